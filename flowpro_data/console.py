@@ -1,0 +1,44 @@
+"""Logging and progress bars shared by every command."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from collections.abc import Iterable, Iterator
+from typing import TypeVar
+
+from tqdm.auto import tqdm
+
+T = TypeVar("T")
+
+LOGGER_NAME = "flowpro"
+
+
+def get_logger(name: str | None = None) -> logging.Logger:
+    """The package logger (or a child of it)."""
+    return logging.getLogger(LOGGER_NAME if name is None else f"{LOGGER_NAME}.{name}")
+
+
+def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
+    """Configure the flowpro logger for a CLI run: INFO by default, DEBUG with -v, WARNING with -q."""
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose > 0 else logging.INFO)
+    logger = logging.getLogger(LOGGER_NAME)
+    logger.setLevel(level)
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+        logger.addHandler(handler)
+    logger.propagate = False
+    # lerobot and libav are chatty at INFO; keep them to warnings.
+    for noisy in ("lerobot", "libav", "datasets", "huggingface_hub"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def progress(iterable: Iterable[T], *, desc: str, total: int | None = None, unit: str = "it",
+             disable: bool | None = None) -> Iterator[T]:
+    """A tqdm bar on stderr; silent when stderr is not a terminal or FLOWPRO_NO_PROGRESS is set."""
+    if disable is None:
+        disable = bool(os.environ.get("FLOWPRO_NO_PROGRESS")) or not sys.stderr.isatty()
+    return iter(tqdm(iterable, desc=desc, total=total, unit=unit, disable=disable, leave=False,
+                     file=sys.stderr))

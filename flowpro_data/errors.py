@@ -1,0 +1,57 @@
+"""One error hierarchy for every command.
+
+Every error a user can cause derives from :class:`FlowproError`; its message names what was
+expected and what was found (the file, the topic, the valid choices). The CLIs print the message
+and exit with a status code instead of a traceback.
+"""
+
+from __future__ import annotations
+
+
+class FlowproError(Exception):
+    """Base class of every error flowpro-data raises on purpose."""
+
+
+class UsageError(FlowproError):
+    """Bad command-line usage or configuration (exit status 2)."""
+
+
+class RecipeError(FlowproError):
+    """A recipe file is missing, malformed, or disagrees with its schema."""
+
+
+class LogError(FlowproError):
+    """A log file cannot be read, or its content breaks the flowpro-log/1 profile.
+
+    ``path`` and ``topic`` say where; ``recovered`` is True when part of the file was still usable.
+    """
+
+    def __init__(self, message: str, *, path: str | None = None, topic: str | None = None) -> None:
+        where = ", ".join(p for p in (path and f"file {path}", topic and f"topic {topic}") if p)
+        super().__init__(f"{where}: {message}" if where else message)
+        self.path = path
+        self.topic = topic
+
+
+class NotMcapError(LogError):
+    """The file is not an MCAP file (bad magic) or is empty."""
+
+
+class MissingTopicError(LogError):
+    """A required topic is absent; the message lists the topics the file has."""
+
+
+class SchemaError(LogError):
+    """A channel has an unknown schema or message encoding."""
+
+
+class EventSequenceError(LogError):
+    """The /flowpro/events sequence is broken (e.g. rollback without intervention)."""
+
+
+class JointNameError(LogError):
+    """Joint names in the log do not match the recipe; the message lists both."""
+
+
+class DatasetError(FlowproError):
+    """An output or input dataset is missing, exists when it must not, or is inconsistent."""

@@ -1,0 +1,221 @@
+"""Recipes: one TOML file per robot/task setup (pipelines/*.toml), loaded into frozen dataclasses.
+
+The file is checked against schemas/recipe.schema.json first, and every problem is reported at
+once, so a user fixes a recipe in one pass rather than one error per run.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+
+from flowpro_data import profile
+from flowpro_data.errors import RecipeError
+from flowpro_data.resources import load_schema, pipelines_dir
+
+DEFAULT_FPS = 30
+"""Dataset frame rate when no recipe is given: the simulator's camera rate (Hz)."""
+DEFAULT_TOLERANCE_S = 0.05
+DEFAULT_CHUNK_HORIZON = 30
+DEFAULT_RECIPE = "sim_bimanual"
+
+
+@dataclass(frozen=True)
+class VideoSettings:
+    """Video codec settings; the defaults are lerobot 0.6's (AV1 via SVT-AV1, CRF 30, preset 12, GOP 2)."""
+
+    codec: str = "libsvtav1"
+    crf: float = 30
+    preset: int | str | None = 12
+    gop: int = 2
+    pix_fmt: str = "yuv420p"
+
+    def codec_options(self, threads: int | None = None) -> dict[str, str]:
+        """Options for PyAV's ``add_stream``, as lerobot passes them for the same codec."""
+        options = {"g": str(self.gop), "crf": str(self.crf)}
+        if self.preset is not None:
+            options["preset"] = str(self.preset)
+        if self.codec == "libsvtav1" and threads is not None:
+            options["svtav1-params"] = f"lp={threads}"
+        return options
+
+
+H264_VIDEO = VideoSettings(codec="h264", crf=23, preset="veryfast", gop=2)
+"""The faster option: H.264 (libx264, veryfast). Decodes everywhere; files about 1.5-2x larger."""
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """One arm: its kinematic model, end-effector frame, joints, gripper and base pose."""
+
+    name: str
+    ee_frame: str
+    joints: tuple[str, ...]
+    robot: str | None = None
+    urdf: str | None = None
+    joint_prefix: str = ""
+    gripper_joint: str | None = None
+    gripper_range: tuple[float, float] = (0.0, 1.0)
+    base_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    base_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def dataset_joint_names(self) -> tuple[str, ...]:
+        """The arm's joint names as they appear in logs and datasets (prefix + URDF name), gripper last."""
+        names = [self.joint_prefix + j for j in self.joints]
+        if self.gripper_joint:
+            names.append(self.joint_prefix + self.gripper_joint)
+        return tuple(names)
+
+    def urdf_path(self) -> Path:
+        """The URDF file: ``urdf`` as given, or example-robot-data's copy of ``robot``."""
+        if self.urdf:
+            return Path(self.urdf)
+        if self.robot:
+            return example_robot_urdf(self.robot)
+        raise RecipeError(f"arm {self.name!r} has neither 'urdf' nor 'robot'")
+
+
+@dataclass(frozen=True)
+class AlignmentWeights:
+    """Weights of d = w_p ||dp|| + w_q d_geo(R, R') + w_g |dg| (RESEARCH.md, Smooth Interpolation)."""
+
+    w_p: float = 1.0
+    w_q: float = 0.5
+    w_g: float = 0.2
+
+
+@dataclass(frozen=True)
+class Topics:
+    """Where contract 1's streams live. State/action may be assembled from several topics, in order."""
+
+    events: str = profile.TOPIC_EVENTS
+    state: tuple[str, ...] = (profile.TOPIC_JOINT_STATES,)
+    action: tuple[str, ...] = (profile.TOPIC_ACTION,)
+    state_joints: tuple[str, ...] | None = None
+    action_joints: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A robot/task setup. ``cameras`` None means: infer from /camera/NAME/compressed topics."""
+
+    name: str
+    fps: int = DEFAULT_FPS
+    tolerance_s: float = DEFAULT_TOLERANCE_S
+    chunk_horizon: int = DEFAULT_CHUNK_HORIZON
+    robot_type: str | None = None
+    task: str | None = None
+    topics: Topics = field(default_factory=Topics)
+    cameras: dict[str, str] | None = None
+    arms: tuple[ArmSpec, ...] = ()
+    alignment: AlignmentWeights = field(default_factory=AlignmentWeights)
+    video: VideoSettings = field(default_factory=VideoSettings)
+    source: str | None = None
+
+    @property
+    def joint_names(self) -> tuple[str, ...] | None:
+        """All arms' dataset joint names in recipe order, or None when the recipe has no arms."""
+        if not self.arms:
+            return None
+        return tuple(n for arm in self.arms for n in arm.dataset_joint_names)
+
+    @property
+    def expected_state_joints(self) -> tuple[str, ...] | None:
+        return self.topics.state_joints or self.joint_names
+
+    @property
+    def expected_action_joints(self) -> tuple[str, ...] | None:
+        return self.topics.action_joints or self.joint_names
+
+
+def inferred_recipe() -> Recipe:
+    """The recipe used when none is given: default topics, joints and cameras read from the log."""
+    return Recipe(name="inferred")
+
+
+def example_robot_urdf(robot: str) -> Path:
+    """The URDF that example-robot-data ships for ``robot`` (e.g. so101, ur5, panda), found offline."""
+    try:
+        root = Path(str(metadata.distribution("example-robot-data").locate_file(
+            "cmeel.prefix/share/example-robot-data/robots")))
+    except metadata.PackageNotFoundError as exc:
+        raise RecipeError("example-robot-data is not installed") from exc
+    known = {"so101": "so_arm_description/urdf/so101.urdf", "so100": "so_arm_description/urdf/so100.urdf",
+             "ur5": "ur_description/urdf/ur5_robot.urdf", "panda": "panda_description/urdf/panda.urdf"}
+    if robot in known:
+        return root / known[robot]
+    matches = sorted(root.glob(f"*/urdf/{robot}.urdf"))
+    if matches:
+        return matches[0]
+    available = sorted({p.stem for p in root.glob("*/urdf/*.urdf")})
+    raise RecipeError(f"example-robot-data has no robot {robot!r}; available: {', '.join(available)}")
+
+
+def resolve_recipe_path(name_or_path: str | Path) -> Path:
+    """A recipe path, or the name of a shipped one (``sim_bimanual`` -> pipelines/sim_bimanual.toml)."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" and path.exists():
+        return path
+    shipped = pipelines_dir() / f"{Path(name_or_path).stem}.toml"
+    if shipped.exists():
+        return shipped
+    available = sorted(p.stem for p in pipelines_dir().glob("*.toml"))
+    raise RecipeError(f"recipe {str(name_or_path)!r} not found; shipped recipes: {', '.join(available)}")
+
+
+def load_recipe(name_or_path: str | Path = DEFAULT_RECIPE) -> Recipe:
+    """Load and validate a recipe; a RecipeError lists every problem in the file."""
+    path = resolve_recipe_path(name_or_path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise RecipeError(f"recipe {path}: not valid TOML: {exc}") from exc
+    return recipe_from_dict(raw, source=str(path))
+
+
+def recipe_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Recipe:
+    """Build a Recipe from parsed TOML after schema validation (all problems reported together)."""
+    validator = jsonschema.Draft202012Validator(load_schema("recipe.schema.json"))
+    problems = sorted(validator.iter_errors(raw), key=lambda e: list(map(str, e.path)))
+    if problems:
+        lines = [f"  - {'.'.join(map(str, e.path)) or '<top>'}: {e.message}" for e in problems]
+        raise RecipeError(f"recipe {source} has {len(problems)} problem(s):\n" + "\n".join(lines))
+    ds = raw.get("dataset", {})
+    tp = raw.get("topics", {})
+    topics = Topics(
+        events=tp.get("events", profile.TOPIC_EVENTS),
+        state=tuple(tp.get("state", (profile.TOPIC_JOINT_STATES,))),
+        action=tuple(tp.get("action", (profile.TOPIC_ACTION,))),
+        state_joints=tuple(tp["state_joints"]) if "state_joints" in tp else None,
+        action_joints=tuple(tp["action_joints"]) if "action_joints" in tp else None,
+    )
+    arms = []
+    for a in raw.get("arms", []):
+        if not a.get("robot") and not a.get("urdf"):
+            raise RecipeError(f"recipe {source}: arm {a['name']!r} needs 'robot' or 'urdf'")
+        arms.append(ArmSpec(
+            name=a["name"], ee_frame=a["ee_frame"], joints=tuple(a["joints"]), robot=a.get("robot"),
+            urdf=a.get("urdf"), joint_prefix=a.get("joint_prefix", ""), gripper_joint=a.get("gripper_joint"),
+            gripper_range=tuple(a.get("gripper_range", (0.0, 1.0))),
+            base_xyz=tuple(a.get("base_xyz", (0.0, 0.0, 0.0))), base_rpy=tuple(a.get("base_rpy", (0.0, 0.0, 0.0))),
+        ))
+    names = [n for arm in arms for n in arm.dataset_joint_names]
+    if len(set(names)) != len(names):
+        raise RecipeError(f"recipe {source}: joint names repeat across arms: {names}")
+    vd = raw.get("video", {})
+    video = VideoSettings(codec=vd.get("codec", "libsvtav1"), crf=vd.get("crf", 30),
+                          preset=vd.get("preset", 12 if vd.get("codec", "libsvtav1") == "libsvtav1" else None),
+                          gop=vd.get("gop", 2))
+    return Recipe(
+        name=raw["name"], fps=ds.get("fps", DEFAULT_FPS), tolerance_s=ds.get("tolerance_s", DEFAULT_TOLERANCE_S),
+        chunk_horizon=ds.get("chunk_horizon", DEFAULT_CHUNK_HORIZON), robot_type=raw.get("robot_type"),
+        task=raw.get("task"), topics=topics,
+        cameras=dict(raw["cameras"]) if "cameras" in raw else None, arms=tuple(arms),
+        alignment=AlignmentWeights(**raw.get("alignment", {})), video=video, source=source,
+    )
