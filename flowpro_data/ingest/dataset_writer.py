@@ -1,0 +1,298 @@
+"""Assemble finished parts into a LeRobot v3.0 dataset (contract 2), through lerobot's own metadata code.
+
+Frames go to data/chunk-XXX/file-XXX.parquet (one file per log) with the schema lerobot derives from
+the features; each log's camera videos are already encoded and become videos/<key>/chunk-XXX/file-XXX.mp4
+as they are; episode metadata, tasks and stats are written by lerobot's LeRobotDatasetMetadata so the
+result is what lerobot itself would write. Appending opens the existing metadata and continues its
+indices, files and stats.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from lerobot.configs.video import VideoEncoderConfig
+from lerobot.datasets.compute_stats import compute_episode_stats
+from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+from lerobot.datasets.feature_utils import get_hf_features_from_features
+from lerobot.datasets.io_utils import write_info
+
+from flowpro_data import __version__, profile
+from flowpro_data.errors import DatasetError
+from flowpro_data.recipe import Recipe, VideoSettings
+
+OBS_STATE = "observation.state"
+ACTION = "action"
+OBS_IMAGES_PREFIX = "observation.images."
+PHASE = "intervention.phase"
+INTERVENTION_INDEX = "intervention.index"
+INTERVENTIONS_PATH = "meta/interventions.parquet"
+FLOWPRO_META_PATH = "meta/flowpro.json"
+
+INTERVENTIONS_SCHEMA = pa.schema([
+    ("intervention_index", pa.int64()),
+    ("kind", pa.string()),
+    ("source_log", pa.string()),
+    ("source_sha256", pa.string()),
+    ("session_episode", pa.string()),
+    ("log_intervention_id", pa.int64()),
+    ("negative_episode_index", pa.int64()),
+    ("negative_first_frame", pa.int64()),
+    ("negative_last_frame", pa.int64()),
+    ("correction_episode_index", pa.int64()),
+    ("correction_first_frame", pa.int64()),
+    ("correction_last_frame", pa.int64()),
+    ("rollback_to_ns", pa.int64()),
+    ("intervention_ns", pa.int64()),
+    ("teleop_start_ns", pa.int64()),
+    ("teleop_end_ns", pa.int64()),
+    ("session_success", pa.bool_()),
+])
+"""meta/interventions.parquet: one row per intervention (contract 2; datasets/README.md)."""
+
+
+def camera_key(name: str) -> str:
+    return OBS_IMAGES_PREFIX + name
+
+
+def dataset_features(record: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The LeRobot features of a part (without lerobot's default index/timestamp features)."""
+    features: dict[str, dict[str, Any]] = {
+        OBS_STATE: {"dtype": "float32", "shape": (len(record["state_names"]),), "names": record["state_names"]},
+        ACTION: {"dtype": "float32", "shape": (len(record["action_names"]),), "names": record["action_names"]},
+    }
+    for cam in record["cameras"]:
+        features[camera_key(cam["name"])] = {"dtype": "video", "shape": (cam["height"], cam["width"], 3),
+                                             "names": ["height", "width", "channels"]}
+    features[PHASE] = {"dtype": "int64", "shape": (1,), "names": None}
+    features[INTERVENTION_INDEX] = {"dtype": "int64", "shape": (1,), "names": None}
+    return features
+
+
+def features_mismatch(existing: dict[str, dict[str, Any]], new: dict[str, dict[str, Any]]) -> str | None:
+    """Why a part cannot join a dataset with ``existing`` features, or None."""
+    problems = []
+    for key in sorted(set(existing) | set(new)):
+        if key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+            continue
+        a, b = existing.get(key), new.get(key)
+        if a is None or b is None:
+            problems.append(f"{key} is {'missing from the dataset' if a is None else 'missing from the log'}")
+        elif tuple(a["shape"]) != tuple(b["shape"]) or (a.get("names") or None) != (b.get("names") or None):
+            problems.append(f"{key}: dataset has shape {tuple(a['shape'])} names {a.get('names')}, "
+                            f"log has shape {tuple(b['shape'])} names {b.get('names')}")
+    return "; ".join(problems) or None
+
+
+def encoder_config(video: VideoSettings) -> VideoEncoderConfig:
+    """lerobot's record of the codec settings, stored as video.* in info.json."""
+    return VideoEncoderConfig(vcodec=video.codec, pix_fmt=video.pix_fmt, g=video.gop, crf=video.crf,
+                              preset=video.preset)
+
+
+class DatasetAssembler:
+    """Builds (or extends) a dataset directory from parts; call add_part() per log, then finish()."""
+
+    def __init__(self, root: Path, *, repo_id: str, recipe: Recipe, video: VideoSettings, append: bool,
+                 first_record: dict[str, Any]) -> None:
+        self.root = root
+        self.recipe = recipe
+        self.video = video
+        features = dataset_features(first_record)
+        if append:
+            self.meta = LeRobotDatasetMetadata(repo_id, root=root)
+            self.features = {k: v for k, v in self.meta.features.items()}
+        else:
+            self.meta = LeRobotDatasetMetadata.create(repo_id=repo_id, fps=recipe.fps, features=features,
+                                                      robot_type=recipe.robot_type, root=root, use_videos=True)
+            self.features = self.meta.features
+        self.hf_features = get_hf_features_from_features(self.features)
+        self.next_data_file = len(list((root / "data").glob("chunk-*/file-*.parquet")))
+        self.next_video_file = {k: len(list((root / "videos" / k).glob("chunk-*/file-*.mp4")))
+                                for k in self.meta.video_keys}
+        self.flowpro_meta = self._load_flowpro_meta()
+        self.interventions = self._load_interventions()
+        self.next_intervention = (int(self.interventions["intervention_index"].to_numpy().max()) + 1
+                                  if self.interventions.num_rows else 0)
+        self.new_episodes = 0
+
+    # ------------------------------------------------------------------------------------------------
+    def known_hashes(self) -> set[str]:
+        return {s["sha256"] for s in self.flowpro_meta["sources"]}
+
+    def mismatch(self, record: dict[str, Any]) -> str | None:
+        return features_mismatch(self.features, dataset_features(record))
+
+    def add_part(self, record: dict[str, Any], arrays: dict[str, np.ndarray], part_dir: Path) -> dict[str, Any]:
+        """Append one part's episodes; returns what was added (episode range, frames, interventions)."""
+        fps = self.recipe.fps
+        lengths = arrays["lengths"]
+        first_episode = self.meta.total_episodes
+        first_index = self.meta.total_frames
+        n = int(lengths.sum())
+        episode_index = np.repeat(np.arange(first_episode, first_episode + len(lengths)), lengths)
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        frame_index = np.arange(n) - np.repeat(starts, lengths)
+        tasks = [e["task"] for e in record["episodes"]]
+        self.meta.save_episode_tasks(list(dict.fromkeys(tasks)))
+        task_index = np.repeat([self.meta.get_task_index(t) for t in tasks], lengths)
+        ivid_map = {}
+        for row in record["interventions"]:
+            ivid_map[(row["session_episode"], row["log_intervention_id"])] = self.next_intervention
+            self.next_intervention += 1
+        session_of_frame = np.repeat(np.arange(len(lengths)), lengths)
+        index_col = np.full(n, -1, dtype=np.int64)
+        for (session, local_id), global_id in ivid_map.items():
+            pieces = [i for i, e in enumerate(record["episodes"]) if e["session_episode"] == session]
+            mask = np.isin(session_of_frame, pieces) & (arrays["ivid"] == local_id)
+            index_col[mask] = global_id
+        phase = arrays["phase"].astype(np.int64)
+        phase[index_col < 0] = 0
+        columns = {
+            OBS_STATE: arrays["state"].astype(np.float32),
+            ACTION: arrays["action"].astype(np.float32),
+            PHASE: phase,
+            INTERVENTION_INDEX: index_col,
+            "timestamp": (frame_index / fps).astype(np.float32),
+            "frame_index": frame_index.astype(np.int64),
+            "episode_index": episode_index.astype(np.int64),
+            "index": (first_index + np.arange(n)).astype(np.int64),
+            "task_index": task_index.astype(np.int64),
+        }
+        data_chunk, data_file = divmod(self.next_data_file, self.meta.chunks_size)
+        self.next_data_file += 1
+        data_path = self.root / self.meta.data_path.format(chunk_index=data_chunk, file_index=data_file)
+        data_path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(self._table(columns), data_path, compression="snappy")
+        video_files = self._place_videos(record, part_dir)
+        for p, ep in enumerate(record["episodes"]):
+            a, b = int(starts[p]), int(starts[p] + lengths[p])
+            ep_data = {k: v[a:b] for k, v in columns.items()}
+            stats = compute_episode_stats(ep_data, {k: self.features[k] for k in ep_data})
+            metadata: dict[str, Any] = {"data/chunk_index": data_chunk, "data/file_index": data_file,
+                                        "dataset_from_index": first_index + a, "dataset_to_index": first_index + b}
+            for cam in record["cameras"]:
+                key = camera_key(cam["name"])
+                chunk, file = video_files[key]
+                metadata[f"videos/{key}/chunk_index"] = chunk
+                metadata[f"videos/{key}/file_index"] = file
+                metadata[f"videos/{key}/from_timestamp"] = a / fps
+                metadata[f"videos/{key}/to_timestamp"] = b / fps
+                stats[key] = {k: np.asarray(v, dtype=np.float64 if k != "count" else np.int64)
+                              for k, v in cam["stats"][p].items()}
+            self.meta.save_episode(first_episode + p, int(lengths[p]), [ep["task"]], stats, metadata)
+        self._add_interventions(record, ivid_map, first_episode)
+        self.new_episodes += len(lengths)
+        self.flowpro_meta["sources"].append({
+            "log": record["source"], "sha256": record["sha256"], "episodes": [first_episode, first_episode + len(lengths) - 1],
+            "frames": n, "interventions": len(ivid_map), "ingested_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        })
+        return {"episodes": len(lengths), "frames": n, "interventions": len(ivid_map),
+                "first_episode": first_episode}
+
+    def finish(self) -> None:
+        """Probe the videos into info.json, close lerobot's metadata writer, write our tables."""
+        self.meta.finalize()
+        if self.new_episodes and self.meta.video_keys:
+            cfg = encoder_config(self.video)
+            for key in self.meta.video_keys:
+                if not self.meta.features[key].get("info"):
+                    self.meta.update_video_info(key, video_encoder=cfg)
+            write_info(self.meta.info, self.root)
+        pq.write_table(self.interventions, self.root / INTERVENTIONS_PATH)
+        (self.root / FLOWPRO_META_PATH).write_text(json.dumps(self.flowpro_meta, indent=1))
+
+    # ------------------------------------------------------------------------------------------------
+    def _table(self, columns: dict[str, np.ndarray]) -> pa.Table:
+        schema = self.hf_features.arrow_schema
+        arrays = []
+        for field in schema:
+            values = columns[field.name]
+            if values.ndim == 2:
+                flat = pa.array(values.reshape(-1))
+                arrays.append(pa.FixedSizeListArray.from_arrays(flat, values.shape[1]).cast(field.type))
+            else:
+                arrays.append(pa.array(values).cast(field.type))
+        return pa.Table.from_arrays(arrays, schema=schema)
+
+    def _place_videos(self, record: dict[str, Any], part_dir: Path) -> dict[str, tuple[int, int]]:
+        placed = {}
+        for cam in record["cameras"]:
+            key = camera_key(cam["name"])
+            flat = self.next_video_file[key]
+            self.next_video_file[key] = flat + 1
+            chunk, file = divmod(flat, self.meta.chunks_size)
+            dst = self.root / self.meta.video_path.format(video_key=key, chunk_index=chunk, file_index=file)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            link_or_copy(part_dir / cam["file"], dst)
+            placed[key] = (chunk, file)
+        return placed
+
+    def _add_interventions(self, record: dict[str, Any], ivid_map: dict[tuple[str, int], int], first_episode: int
+                           ) -> None:
+        rows: dict[str, list[Any]] = {f.name: [] for f in INTERVENTIONS_SCHEMA}
+        for row in record["interventions"]:
+            neg, cor = row["negative"], row["correction"]
+            values = {
+                "intervention_index": ivid_map[(row["session_episode"], row["log_intervention_id"])],
+                "kind": "rollback", "source_log": record["source"], "source_sha256": record["sha256"],
+                "session_episode": row["session_episode"], "log_intervention_id": row["log_intervention_id"],
+                "negative_episode_index": first_episode + neg[0], "negative_first_frame": neg[1],
+                "negative_last_frame": neg[2], "correction_episode_index": first_episode + cor[0],
+                "correction_first_frame": cor[1], "correction_last_frame": cor[2],
+                "rollback_to_ns": row["rollback_to_ns"], "intervention_ns": row["intervention_ns"],
+                "teleop_start_ns": row["teleop_start_ns"], "teleop_end_ns": row["teleop_end_ns"],
+                "session_success": row["session_success"],
+            }
+            for k, v in values.items():
+                rows[k].append(v)
+        if rows["intervention_index"]:
+            new = pa.Table.from_pydict(rows, schema=INTERVENTIONS_SCHEMA)
+            self.interventions = pa.concat_tables([self.interventions, new])
+
+    def _load_interventions(self) -> pa.Table:
+        path = self.root / INTERVENTIONS_PATH
+        if path.exists():
+            return pq.read_table(path).cast(INTERVENTIONS_SCHEMA)
+        return INTERVENTIONS_SCHEMA.empty_table()
+
+    def _load_flowpro_meta(self) -> dict[str, Any]:
+        path = self.root / FLOWPRO_META_PATH
+        if path.exists():
+            return json.loads(path.read_text())
+        return {"profile": profile.PROFILE, "flowpro_data_version": __version__, "recipe": self.recipe.name,
+                "sources": []}
+
+
+def link_or_copy(src: Path, dst: Path) -> None:
+    """Hard-link when possible (same filesystem, no bytes copied), else copy."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def prepare_append_copy(existing: Path, staging_root: Path) -> None:
+    """A staging copy of an existing dataset: meta/ copied (it is rewritten), data and videos hard-linked
+    (never modified: new frames go to new files), so the original stays intact until the swap."""
+    if not (existing / "meta" / "info.json").exists():
+        raise DatasetError(f"{existing} is not a LeRobot dataset (no meta/info.json); cannot --append")
+    for src in existing.rglob("*"):
+        rel = src.relative_to(existing)
+        dst = staging_root / rel
+        if src.is_dir():
+            dst.mkdir(parents=True, exist_ok=True)
+        elif rel.parts[0] == "meta":
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dst)
+        else:
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            link_or_copy(src, dst)

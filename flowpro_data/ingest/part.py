@@ -1,0 +1,294 @@
+"""One log -> one "part": the frames of its episodes (arrays), its videos, its interventions.
+
+A part is built in its own directory and marked complete by writing part.json last, so an ingest
+that is killed keeps every finished part and a rerun resumes from them. Parts know nothing of the
+dataset they will join; assembly gives them global indices.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flowpro_data import profile
+from flowpro_data.errors import LogError
+from flowpro_data.ingest.reader import Decoders, LogReader
+from flowpro_data.ingest.resample import (
+    contiguous_runs,
+    grid_times_ns,
+    hold_index,
+    interpolate_joints,
+    nearest_index,
+)
+from flowpro_data.ingest.segments import (
+    PHASE_AUTONOMOUS,
+    PHASE_CORRECTION,
+    PHASE_ROLLED_BACK,
+    SessionEpisode,
+    plan_episodes,
+)
+from flowpro_data.ingest.source import LogSource
+from flowpro_data.ingest.streams import IMAGE_SCHEMAS, LogStreams, collect_streams, image_bytes
+from flowpro_data.ingest.video import CameraEncoder, CameraJob
+from flowpro_data.recipe import Recipe, VideoSettings
+
+PART_JSON = "part.json"
+PART_ARRAYS = "frames.npz"
+
+
+@dataclass(frozen=True)
+class IngestOptions:
+    """Settings shared by every log of one ingest run."""
+
+    recipe: Recipe
+    video: VideoSettings
+    task: str | None = None
+    min_episode_frames: int = 2
+
+
+@dataclass
+class _Piece:
+    session: SessionEpisode
+    segment_index: int
+    t_ns: np.ndarray
+    state: np.ndarray
+    action: np.ndarray
+    phase: np.ndarray
+    ivid: np.ndarray
+    cam_src: dict[str, np.ndarray]
+
+
+def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptions) -> dict[str, Any]:
+    """Ingest one log into ``part_dir``; returns the part record (also saved as part.json)."""
+    t0 = time.perf_counter()
+    part_dir.mkdir(parents=True, exist_ok=True)
+    recipe = opts.recipe
+    reader = LogReader(source)
+    streams = collect_streams(reader, recipe)
+    warnings = list(streams.warnings)
+    task = _default_task(opts, streams, source)
+    plan = plan_episodes(_events(streams), streams.t_first_ns, streams.t_last_ns,
+                         default_name=Path(source.name).stem, default_task=task)
+    warnings += list(plan.warnings)
+    errors = [f"episode {name!r} rejected: {why}" for name, why in plan.rejected]
+    pieces: list[_Piece] = []
+    for ep in plan.episodes:
+        if ep.task is None:
+            raise LogError("the log has no events and no task: pass --task, set 'task' in the recipe, or "
+                           f"record an MCAP metadata record {profile.METADATA_NAME!r} with a 'task' key",
+                           path=source.name)
+        for si, seg in enumerate(ep.segments):
+            pieces += _resample_segment(ep, si, streams, recipe, opts, warnings)
+    interventions = _locate_interventions(plan.episodes, pieces, warnings)
+    if not pieces:
+        raise LogError("no frames could be ingested: " + "; ".join(errors + warnings[-3:] or ["log is empty"]),
+                       path=source.name)
+    cameras = _encode_videos(reader, streams, pieces, part_dir, opts, warnings)
+    record = _save(part_dir, source, sha256, pieces, interventions, cameras, streams, warnings, errors,
+                   reader.problems.recovered, time.perf_counter() - t0)
+    return record
+
+
+def _events(streams: LogStreams) -> list:
+    return streams.events
+
+
+def _default_task(opts: IngestOptions, streams: LogStreams, source: LogSource) -> str | None:
+    meta_task = streams.metadata.get(profile.METADATA_NAME, {}).get("task")
+    return opts.task or meta_task or opts.recipe.task
+
+
+def _resample_segment(ep: SessionEpisode, si: int, streams: LogStreams, recipe: Recipe, opts: IngestOptions,
+                      warnings: list[str]) -> list[_Piece]:
+    seg = ep.segments[si]
+    tol = int(recipe.tolerance_s * 1e9)
+    t = grid_times_ns(seg.start_ns, seg.end_ns, recipe.fps)
+    if len(t) == 0:
+        return []
+    valid = np.ones(len(t), dtype=bool)
+    gaps: list[str] = []
+
+    def note(mask: np.ndarray, topic: str) -> None:
+        nonlocal valid
+        runs = contiguous_runs(~mask)
+        inner = [(a, b) for a, b in runs if a > 0 and b < len(t)]
+        for a, b in inner:
+            gaps.append(f"{topic} has a gap of {(b - a) / recipe.fps:.2f} s (> tolerance {recipe.tolerance_s} s) "
+                        f"at t={(t[a] - streams.t_first_ns) / 1e9:.3f} s")
+        valid &= mask
+
+    states = []
+    for s in streams.state:
+        q, ok = interpolate_joints(s.t_ns, s.position, t, tol)
+        note(ok, s.topic)
+        states.append(q)
+    actions = []
+    for s in streams.action:
+        idx, ok = hold_index(s.t_ns, t, tol, seg.start_ns)
+        note(ok, s.topic)
+        actions.append(s.position[idx] if len(s.t_ns) else np.zeros((len(t), len(s.names))))
+    cam_src: dict[str, np.ndarray] = {}
+    for cam in streams.cameras:
+        idx, ok = nearest_index(cam.t_ns, t, tol, seg.start_ns - tol, seg.end_ns + tol)
+        note(ok, cam.topic)
+        cam_src[cam.name] = cam.ordinal[idx] if len(cam.ordinal) else np.zeros(len(t), np.int64)
+    phase = np.full(len(t), PHASE_AUTONOMOUS, dtype=np.int64)
+    ivid = np.full(len(t), -1, dtype=np.int64)
+    for lab in seg.labels:
+        inside = (t >= lab.start_ns) & (t <= lab.end_ns)
+        phase[inside] = lab.phase
+        ivid[inside] = lab.intervention_id
+    state = np.concatenate(states, axis=1).astype(np.float32)
+    action = np.concatenate(actions, axis=1).astype(np.float32)
+    if gaps:
+        warnings.append(f"episode {ep.name!r}: " + "; ".join(gaps) + " -> split into separate episodes")
+    pieces = []
+    for a, b in contiguous_runs(valid):
+        if b - a < opts.min_episode_frames:
+            warnings.append(f"episode {ep.name!r}: dropped a {b - a}-frame stretch between gaps")
+            continue
+        pieces.append(_Piece(ep, si, t[a:b], state[a:b], action[a:b], phase[a:b], ivid[a:b],
+                             {k: v[a:b] for k, v in cam_src.items()}))
+    lost = int((~valid).sum())
+    if lost and not gaps:
+        warnings.append(f"episode {ep.name!r}: {lost} frame(s) at a segment edge had no sample within tolerance "
+                        "and were left out")
+    return pieces
+
+
+def _locate_interventions(episodes: tuple[SessionEpisode, ...], pieces: list[_Piece], warnings: list[str]
+                          ) -> list[dict[str, Any]]:
+    """For every intervention, the pieces and frame ranges of tau_l and tau_w (see contract 2)."""
+    rows = []
+    for ep in episodes:
+        for iv in ep.interventions:
+            neg = _frames(pieces, ep, iv.id, PHASE_ROLLED_BACK, last=True)
+            cor = _frames(pieces, ep, iv.id, PHASE_CORRECTION, last=False)
+            if neg is None or cor is None:
+                warnings.append(f"episode {ep.name!r}: intervention {iv.id} lost its "
+                                f"{'negative segment' if neg is None else 'correction'} to gaps; not labelled")
+                for p in pieces:
+                    if p.session is ep:
+                        drop = p.ivid == iv.id
+                        p.phase[drop] = PHASE_AUTONOMOUS
+                        p.ivid[drop] = -1
+                continue
+            rows.append({"log_intervention_id": iv.id, "session_episode": ep.name, "negative": neg,
+                         "correction": cor, "rollback_to_ns": iv.rollback_to_ns,
+                         "intervention_ns": iv.intervention_ns, "teleop_start_ns": iv.teleop_start_ns,
+                         "teleop_end_ns": iv.teleop_end_ns, "session_success": ep.success})
+    return rows
+
+
+def _frames(pieces: list[_Piece], ep: SessionEpisode, iid: int, phase: int, last: bool
+            ) -> list[int] | None:
+    hits = [(pi, np.flatnonzero((p.phase == phase) & (p.ivid == iid)))
+            for pi, p in enumerate(pieces) if p.session is ep]
+    hits = [(pi, idx) for pi, idx in hits if len(idx)]
+    if not hits:
+        return None
+    pi, idx = hits[-1] if last else hits[0]
+    return [pi, int(idx[0]), int(idx[-1])]
+
+
+def _encode_videos(reader: LogReader, streams: LogStreams, pieces: list[_Piece], part_dir: Path,
+                   opts: IngestOptions, warnings: list[str]) -> list[dict[str, Any]]:
+    """Pass 2: stream the camera messages again, decode the needed frames and encode each camera's mp4."""
+    if not streams.cameras:
+        return []
+    bounds, start = [], 0
+    for p in pieces:
+        bounds.append((start, start + len(p.t_ns)))
+        start += len(p.t_ns)
+    encoders: dict[str, CameraEncoder] = {}
+    topic_to_cam: dict[str, str] = {}
+    for cam in streams.cameras:
+        job = CameraJob(cam.name, part_dir / f"{_safe(cam.name)}.mp4", opts.recipe.fps, cam.height, cam.width,
+                        opts.video, np.concatenate([p.cam_src[cam.name] for p in pieces]), bounds)
+        encoders[cam.name] = CameraEncoder(job)
+        topic_to_cam[cam.topic] = cam.name
+    for enc in encoders.values():
+        enc.start()
+    decoders = Decoders(reader.source.name)
+    seen = dict.fromkeys(topic_to_cam, 0)
+    try:
+        for info, msg in reader.messages():
+            name = topic_to_cam.get(info.topic)
+            if name is None:
+                continue
+            ordinal = seen[info.topic]
+            seen[info.topic] = ordinal + 1
+            enc = encoders[name]
+            if enc.wants(ordinal):
+                data, _ = image_bytes(decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data))
+                enc.put(ordinal, data)
+    finally:
+        for enc in encoders.values():
+            enc.finish()
+    out = []
+    for name, enc in encoders.items():
+        job = enc.job
+        warnings += job.warnings
+        if job.frames_written != len(job.frame_src):
+            raise LogError(f"camera {name}: encoded {job.frames_written} frames, expected {len(job.frame_src)}",
+                           path=reader.source.name)
+        out.append({"name": name, "file": job.path.name, "height": job.height, "width": job.width,
+                    "frames": job.frames_written,
+                    "stats": [{k: np.asarray(v).tolist() for k, v in s.items()} for s in job.stats]})
+    return out
+
+
+def _safe(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
+
+
+def _save(part_dir: Path, source: LogSource, sha256: str, pieces: list[_Piece], interventions: list[dict[str, Any]],
+          cameras: list[dict[str, Any]], streams: LogStreams, warnings: list[str], errors: list[str],
+          recovered: bool, seconds: float) -> dict[str, Any]:
+    arrays = {
+        "t_ns": np.concatenate([p.t_ns for p in pieces]),
+        "state": np.concatenate([p.state for p in pieces]),
+        "action": np.concatenate([p.action for p in pieces]),
+        "phase": np.concatenate([p.phase for p in pieces]),
+        "ivid": np.concatenate([p.ivid for p in pieces]),
+        "lengths": np.asarray([len(p.t_ns) for p in pieces], dtype=np.int64),
+    }
+    tmp = part_dir / (PART_ARRAYS + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, part_dir / PART_ARRAYS)
+    record = {
+        "source": source.name,
+        "files": [str(f) for f in source.files],
+        "sha256": sha256,
+        "state_names": [n for s in streams.state for n in s.names],
+        "action_names": [n for s in streams.action for n in s.names],
+        "episodes": [{"session_episode": p.session.name, "task": p.session.task, "success": p.session.success,
+                      "segment": p.segment_index, "length": len(p.t_ns), "t0_ns": int(p.t_ns[0])} for p in pieces],
+        "interventions": interventions,
+        "cameras": cameras,
+        "counts": {t: c.as_dict() for t, c in streams.counts.items()},
+        "status": "partial" if (errors or recovered) else "ok",
+        "warnings": warnings,
+        "errors": errors,
+        "seconds": round(seconds, 3),
+    }
+    tmp_json = part_dir / (PART_JSON + ".tmp")
+    tmp_json.write_text(json.dumps(record, indent=1))
+    os.replace(tmp_json, part_dir / PART_JSON)
+    return record
+
+
+def load_part(part_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]] | None:
+    """A finished part (record, arrays), or None when the directory holds no complete part."""
+    if not (part_dir / PART_JSON).exists() or not (part_dir / PART_ARRAYS).exists():
+        return None
+    record = json.loads((part_dir / PART_JSON).read_text())
+    with np.load(part_dir / PART_ARRAYS) as z:
+        arrays = {k: z[k] for k in z.files}
+    return record, arrays

@@ -1,0 +1,375 @@
+"""Pass 1 of an ingest: every non-image stream of a log as arrays, plus the index of camera frames.
+
+Image payloads are not kept (only their sensor times and ordinals), so memory stays proportional
+to the joint streams, not to the video. Messages whose sensor time does not advance are dropped and
+counted (duplicate or non-monotonic timestamps), as are joint states holding NaN or inf.
+"""
+
+from __future__ import annotations
+
+import base64
+import struct
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from flowpro_data import profile
+from flowpro_data.errors import JointNameError, MissingTopicError
+from flowpro_data.ingest.reader import ChannelInfo, Decoders, LogReader
+from flowpro_data.recipe import Recipe
+
+JOINT_STATE_SCHEMAS = (profile.SCHEMA_JOINT_STATE,)
+IMAGE_SCHEMAS = (profile.SCHEMA_COMPRESSED_IMAGE,)
+
+
+@dataclass
+class TopicCounts:
+    """Per-topic message accounting for the ingest report."""
+
+    received: int = 0
+    kept: int = 0
+    duplicate_t: int = 0
+    non_monotonic_t: int = 0
+    non_finite: int = 0
+    corrupt: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class JointSeries:
+    """One JointState topic: strictly increasing sensor times and positions in ``names`` order."""
+
+    topic: str
+    names: tuple[str, ...]
+    t_ns: np.ndarray
+    position: np.ndarray
+
+
+@dataclass(frozen=True)
+class CameraIndex:
+    """Kept frames of one camera: sensor time and ordinal among the topic's messages in file order."""
+
+    name: str
+    topic: str
+    t_ns: np.ndarray
+    ordinal: np.ndarray
+    height: int
+    width: int
+
+
+@dataclass(frozen=True)
+class RawEvent:
+    """An events message: log time, payload (None when not JSON), and its problem if invalid."""
+
+    t_ns: int
+    payload: Any
+    problem: str | None
+
+
+@dataclass
+class LogStreams:
+    """Everything pass 1 learns about a log."""
+
+    state: list[JointSeries]
+    action: list[JointSeries]
+    cameras: list[CameraIndex]
+    events: list[RawEvent]
+    topics: list[str]
+    metadata: dict[str, dict[str, str]]
+    counts: dict[str, TopicCounts] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    t_first_ns: int = 0
+    t_last_ns: int = 0
+
+
+def sensor_time_ns(msg: Any, log_time_ns: int) -> int:
+    """Header stamp when non-zero, else the message log time (contract 1)."""
+    stamp = _get(msg, "header", "stamp")
+    if stamp is None:
+        stamp = _get(msg, "timestamp")
+    if stamp is None:
+        return log_time_ns
+    sec = _get(stamp, "sec") or 0
+    nsec = _get(stamp, "nanosec")
+    if nsec is None:
+        nsec = _get(stamp, "nsec") or 0
+    t = profile.stamp_to_ns(sec, nsec)
+    return t if t > 0 else log_time_ns
+
+
+def _get(obj: Any, *keys: str) -> Any:
+    for key in keys:
+        if obj is None:
+            return None
+        obj = obj.get(key) if isinstance(obj, dict) else getattr(obj, key, None)
+    return obj
+
+
+def cdr_image_stamp_ns(data: bytes, log_time_ns: int) -> int:
+    """The header stamp of a CDR CompressedImage without decoding its payload (little-endian CDR)."""
+    if len(data) >= 12 and data[1] == 1:
+        sec, nsec = struct.unpack_from("<iI", data, 4)
+        t = profile.stamp_to_ns(sec, nsec)
+        return t if t > 0 else log_time_ns
+    return -1
+
+
+def image_bytes(msg: Any) -> tuple[bytes, str]:
+    """The compressed payload and format of a decoded CompressedImage (CDR) or foxglove JSON image."""
+    data = _get(msg, "data")
+    fmt = str(_get(msg, "format") or "")
+    if isinstance(data, str):
+        data = base64.b64decode(data)
+    return bytes(data or b""), fmt
+
+
+def looks_like_image(data: bytes) -> bool:
+    """A cheap integrity check: JPEG SOI..EOI markers or the PNG signature."""
+    if data[:2] == b"\xff\xd8":
+        return data.rstrip(b"\x00")[-2:] == b"\xff\xd9"
+    return data[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def decode_image_bgr(data: bytes) -> np.ndarray | None:
+    """Decode JPEG/PNG bytes to a BGR uint8 (H, W, 3) array, or None when corrupt."""
+    arr = np.frombuffer(data, dtype=np.uint8)
+    if arr.size == 0:
+        return None
+    img = cv2.imdecode(arr, cv2.IMREAD_COLOR)
+    return img if img is not None and img.ndim == 3 else None
+
+
+@dataclass
+class _JointAcc:
+    topic: str
+    names: tuple[str, ...] | None = None
+    t: list[int] = field(default_factory=list)
+    q: list[list[float]] = field(default_factory=list)
+    last_t: int = -1
+
+
+@dataclass
+class _CamAcc:
+    name: str
+    topic: str
+    t: list[int] = field(default_factory=list)
+    ordinal: list[int] = field(default_factory=list)
+    n_seen: int = 0
+    last_t: int = -1
+    shape: tuple[int, int] | None = None
+
+
+def camera_topics(recipe: Recipe, topics: list[str]) -> dict[str, str]:
+    """Camera name -> topic: the recipe's, or inferred from /camera/NAME/compressed."""
+    if recipe.cameras is not None:
+        return dict(recipe.cameras)
+    found = {}
+    for topic in topics:
+        name = profile.camera_name_from_topic(topic)
+        if name is not None:
+            found[name] = topic
+    return dict(sorted(found.items()))
+
+
+def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
+    """Pass 1: read the whole log once and return its streams (see module docstring)."""
+    path = reader.source.name
+    decoders = Decoders(path)
+    counts: dict[str, TopicCounts] = {}
+    joints: dict[str, _JointAcc] = {t: _JointAcc(t) for t in (*recipe.topics.state, *recipe.topics.action)}
+    cams: dict[str, _CamAcc] = {}
+    cam_by_topic: dict[str, str] | None = dict((t, n) for n, t in (recipe.cameras or {}).items()) \
+        if recipe.cameras is not None else None
+    events: list[RawEvent] = []
+    warnings: list[str] = []
+    t_first, t_last = None, None
+    for info, msg in reader.messages():
+        topic = info.topic
+        t_first = msg.log_time if t_first is None else min(t_first, msg.log_time)
+        t_last = msg.log_time if t_last is None else max(t_last, msg.log_time)
+        if topic in joints:
+            c = counts.setdefault(topic, TopicCounts())
+            c.received += 1
+            _add_joint_state(joints[topic], decoders, info, msg, c, path)
+        elif topic == recipe.topics.events:
+            c = counts.setdefault(topic, TopicCounts())
+            c.received += 1
+            events.append(_event(info, msg))
+            c.kept += 1
+        else:
+            name = cam_by_topic.get(topic) if cam_by_topic is not None else profile.camera_name_from_topic(topic)
+            if name is None:
+                continue
+            c = counts.setdefault(topic, TopicCounts())
+            c.received += 1
+            acc = cams.setdefault(topic, _CamAcc(name, topic))
+            _add_camera_frame(acc, decoders, info, msg, c, path, warnings)
+    warnings = reader.problems.warnings + warnings
+    topics = reader.topics()
+    _require_topics(recipe, topics, path, cams)
+    state = [_finish_joint(joints[t], recipe, path) for t in recipe.topics.state]
+    action = [_finish_joint(joints[t], recipe, path) for t in recipe.topics.action]
+    state = _ordered(state, recipe.expected_state_joints, "state", path)
+    action = _ordered(action, recipe.expected_action_joints, "action", path)
+    cameras = []
+    for topic, acc in cams.items():
+        if acc.shape is None:
+            warnings.append(f"file {path}, topic {topic}: no decodable image; camera {acc.name!r} skipped")
+            continue
+        cameras.append(CameraIndex(acc.name, topic, np.asarray(acc.t, dtype=np.int64),
+                                   np.asarray(acc.ordinal, dtype=np.int64), acc.shape[0], acc.shape[1]))
+    cameras.sort(key=lambda c: c.name)
+    for topic, c in counts.items():
+        bad = c.duplicate_t + c.non_monotonic_t
+        if bad:
+            warnings.append(f"file {path}, topic {topic}: dropped {c.duplicate_t} message(s) with duplicate and "
+                            f"{c.non_monotonic_t} with non-monotonic timestamps")
+        if c.non_finite:
+            warnings.append(f"file {path}, topic {topic}: dropped {c.non_finite} message(s) holding NaN or inf")
+        if c.corrupt:
+            warnings.append(f"file {path}, topic {topic}: dropped {c.corrupt} corrupt or undecodable message(s)")
+    return LogStreams(state=state, action=action, cameras=cameras, events=events, topics=topics,
+                      metadata=reader.metadata, counts=counts, warnings=warnings,
+                      t_first_ns=int(t_first or 0), t_last_ns=int(t_last or 0))
+
+
+def _advance(last_t: int, t: int, c: TopicCounts) -> bool:
+    if t == last_t:
+        c.duplicate_t += 1
+        return False
+    if t < last_t:
+        c.non_monotonic_t += 1
+        return False
+    return True
+
+
+def _add_joint_state(acc: _JointAcc, decoders: Decoders, info: ChannelInfo, msg: Any, c: TopicCounts,
+                     path: str) -> None:
+    decoded = decoders.for_channel(info, JOINT_STATE_SCHEMAS)(msg.data)
+    names = _get(decoded, "name")
+    position = _get(decoded, "position")
+    if names is None or position is None or len(names) != len(position):
+        c.corrupt += 1
+        return
+    names = tuple(str(n) for n in names)
+    if acc.names is None:
+        acc.names = names
+    elif names != acc.names:
+        if sorted(names) != sorted(acc.names):
+            raise JointNameError(f"joint names changed mid-log from {list(acc.names)} to {list(names)}",
+                                 path=path, topic=acc.topic)
+        order = {n: i for i, n in enumerate(names)}
+        position = [position[order[n]] for n in acc.names]
+    t = sensor_time_ns(decoded, msg.log_time)
+    q = [float(x) for x in position]
+    if not np.all(np.isfinite(q)):
+        c.non_finite += 1
+        return
+    if not _advance(acc.last_t, t, c):
+        return
+    acc.last_t = t
+    acc.t.append(t)
+    acc.q.append(q)
+    c.kept += 1
+
+
+def _add_camera_frame(acc: _CamAcc, decoders: Decoders, info: ChannelInfo, msg: Any, c: TopicCounts,
+                      path: str, warnings: list[str]) -> None:
+    ordinal = acc.n_seen
+    acc.n_seen += 1
+    t = -1
+    payload: bytes | None = None
+    if info.message_encoding == "cdr" and info.schema_name in IMAGE_SCHEMAS:
+        t = cdr_image_stamp_ns(msg.data, msg.log_time)
+    if t < 0 or acc.shape is None:
+        decoded = decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data)
+        payload, _fmt = image_bytes(decoded)
+        t = sensor_time_ns(decoded, msg.log_time)
+    if payload is None and info.message_encoding == "cdr":
+        payload_ok = _cdr_payload_looks_ok(msg.data)
+    else:
+        payload_ok = payload is not None and looks_like_image(payload)
+    if not payload_ok:
+        c.corrupt += 1
+        return
+    if acc.shape is None:
+        img = decode_image_bgr(payload) if payload is not None else None
+        if img is None:
+            c.corrupt += 1
+            return
+        acc.shape = (int(img.shape[0]), int(img.shape[1]))
+    if not _advance(acc.last_t, t, c):
+        return
+    acc.last_t = t
+    acc.t.append(t)
+    acc.ordinal.append(ordinal)
+    c.kept += 1
+
+
+def _cdr_payload_looks_ok(data: bytes) -> bool:
+    """SOI/EOI check on the uint8[] tail of a CDR CompressedImage without a full decode."""
+    if data[:2] == b"\x00\x01":
+        # the image payload is the last field: its bytes end the message (modulo padding)
+        tail = data.rstrip(b"\x00")
+        if tail[-2:] == b"\xff\xd9":
+            return b"\xff\xd8" in data[:256]
+        return b"\x89PNG" in data[:256]
+    return True
+
+
+def _event(info: ChannelInfo, msg: Any) -> RawEvent:
+    import json
+
+    try:
+        payload = json.loads(msg.data)
+    except (ValueError, UnicodeDecodeError) as exc:
+        return RawEvent(msg.log_time, None, f"not valid JSON ({exc})")
+    return RawEvent(msg.log_time, payload, profile.event_problem(payload))
+
+
+def _finish_joint(acc: _JointAcc, recipe: Recipe, path: str) -> JointSeries:
+    if acc.names is None:
+        raise MissingTopicError("no decodable JointState message", path=path, topic=acc.topic)
+    return JointSeries(acc.topic, acc.names, np.asarray(acc.t, dtype=np.int64),
+                       np.asarray(acc.q, dtype=np.float64).reshape(len(acc.t), len(acc.names)))
+
+
+def _ordered(series: list[JointSeries], expected: tuple[str, ...] | None, role: str, path: str
+             ) -> list[JointSeries]:
+    """Check the concatenated joint names against the recipe and reorder each topic's columns to it."""
+    found = [n for s in series for n in s.names]
+    if expected is None:
+        return series
+    if sorted(found) != sorted(expected) or len(set(found)) != len(found):
+        missing = [n for n in expected if n not in found]
+        extra = [n for n in found if n not in expected]
+        raise JointNameError(
+            f"{role} joint names do not match the recipe. recipe: {list(expected)}; log: {found}"
+            + (f"; missing: {missing}" if missing else "") + (f"; unexpected: {extra}" if extra else ""),
+            path=path, topic=",".join(s.topic for s in series))
+    out: list[JointSeries] = []
+    offset = 0
+    for s in series:
+        wanted = [n for n in expected[offset:offset + len(s.names)]]
+        if sorted(wanted) != sorted(s.names):
+            # topics split the recipe order differently: keep topic order, reorder inside each
+            wanted = [n for n in expected if n in s.names]
+        idx = [s.names.index(n) for n in wanted]
+        out.append(JointSeries(s.topic, tuple(wanted), s.t_ns, s.position[:, idx]))
+        offset += len(s.names)
+    return out
+
+
+def _require_topics(recipe: Recipe, topics: list[str], path: str, cams: dict[str, _CamAcc]) -> None:
+    required = [*recipe.topics.state, *recipe.topics.action]
+    if recipe.cameras is not None:
+        required += list(recipe.cameras.values())
+    missing = [t for t in required if t not in topics]
+    if missing:
+        raise MissingTopicError(
+            f"required topic(s) {', '.join(missing)} missing; the file has: {', '.join(topics) or 'no topics'}",
+            path=path, topic=missing[0])

@@ -1,0 +1,405 @@
+"""Arm kinematics on Pinocchio: forward kinematics, frame Jacobians and damped least-squares IK.
+
+Everything is expressed in the **world** frame of the recipe (the table frame, z up, metres), not
+in the URDF's base frame: an arm's base sits at ``T_world_base`` built from the recipe's
+``base_xyz`` (m) and ``base_rpy`` (rad, roll-pitch-yaw about fixed x, y, z: R = Rz(yaw) Ry(pitch) Rx(roll)).
+Joint vectors are in the recipe's joint order (``ArmSpec.joints``), radians for revolute joints;
+every other joint of the URDF (the gripper included, unless a function takes it) is held at its
+neutral position. Arrays are float64.
+
+Shapes: ``q_tj`` (T, n) joint positions over T samples; ``p_world_ee`` (T, 3) m; ``R_world_ee``
+(T, 3, 3); Jacobians (6, n) with rows (vx, vy, vz, wx, wy, wz) in the world-aligned frame at the
+end-effector origin (Pinocchio's LOCAL_WORLD_ALIGNED, rotated into the recipe world frame).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from flowpro_data.errors import RecipeError
+from flowpro_data.recipe import ArmSpec
+
+FloatArray = NDArray[np.float64]
+IkMode = Literal["pose", "position"]
+
+
+class ArmModel:
+    """One arm of a recipe as a Pinocchio model, placed in the world frame.
+
+    Attributes:
+        spec: the recipe's arm description.
+        n_joints: number of arm joints (``len(spec.joints)``, gripper excluded).
+        joint_q_index: (n,) int, where each recipe joint sits in the model's configuration vector.
+        gripper_q_index: the gripper joint's index in the configuration vector, or None.
+        lower_rad, upper_rad: (n,) joint position limits of the arm joints (from the URDF).
+        velocity_limit_rad_s: (n,) joint velocity limits (from the URDF).
+        T_world_base: (4, 4) homogeneous pose of the URDF root in the world frame.
+        ee_frame_id: Pinocchio frame id of ``spec.ee_frame``.
+    """
+
+    def __init__(self, spec: ArmSpec) -> None:
+        path = spec.urdf_path()
+        if not path.exists():
+            raise RecipeError(f"arm {spec.name!r}: URDF {path} does not exist")
+        try:
+            model = pin.buildModelFromUrdf(str(path))
+        except (RuntimeError, ValueError) as exc:
+            raise RecipeError(f"arm {spec.name!r}: cannot load URDF {path}: {exc}") from exc
+        self.spec = spec
+        self.model = model
+        self._data = model.createData()
+        if not model.existFrame(spec.ee_frame):
+            frames = ", ".join(f.name for f in model.frames)
+            raise RecipeError(f"arm {spec.name!r}: end-effector frame {spec.ee_frame!r} is not in {path.name}; "
+                              f"the model has frames: {frames}")
+        self.ee_frame_id: int = model.getFrameId(spec.ee_frame)
+        joint_names = list(model.names)[1:]
+        wanted = list(spec.joints) + ([spec.gripper_joint] if spec.gripper_joint else [])
+        missing = [j for j in wanted if j not in joint_names]
+        if missing:
+            raise RecipeError(f"arm {spec.name!r}: joint(s) {', '.join(missing)} not in {path.name}; "
+                              f"the model has joints: {', '.join(joint_names)}")
+        for j in wanted:
+            if model.joints[model.getJointId(j)].nq != 1:
+                raise RecipeError(f"arm {spec.name!r}: joint {j!r} is not a 1-DOF joint")
+        self.joint_q_index = np.array([model.joints[model.getJointId(j)].idx_q for j in spec.joints], dtype=int)
+        self._joint_v_index = np.array([model.joints[model.getJointId(j)].idx_v for j in spec.joints],
+                                       dtype=int)
+        self.gripper_q_index: int | None = (
+            int(model.joints[model.getJointId(spec.gripper_joint)].idx_q) if spec.gripper_joint else None)
+        self.n_joints = len(spec.joints)
+        self.lower_rad: FloatArray = np.asarray(model.lowerPositionLimit, dtype=np.float64)[self.joint_q_index]
+        self.upper_rad: FloatArray = np.asarray(model.upperPositionLimit, dtype=np.float64)[self.joint_q_index]
+        self.velocity_limit_rad_s: FloatArray = np.asarray(
+            model.velocityLimit, dtype=np.float64)[self._joint_v_index]
+        self._q_neutral: FloatArray = np.asarray(pin.neutral(model), dtype=np.float64)
+        self.T_world_base: FloatArray = base_pose(spec.base_xyz, spec.base_rpy)
+        self._M_world_base = pin.SE3(self.T_world_base[:3, :3].copy(), self.T_world_base[:3, 3].copy())
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def neutral_q(self) -> FloatArray:
+        """(n,) the arm joints at the model's neutral configuration, clipped into the limits."""
+        return np.clip(self._q_neutral[self.joint_q_index], self.lower_rad, self.upper_rad)
+
+    def frame_id(self, frame: str) -> int:
+        """Pinocchio id of a frame of this arm; RecipeError listing the frames if unknown."""
+        if not self.model.existFrame(frame):
+            raise RecipeError(f"arm {self.name!r} has no frame {frame!r}; frames: "
+                              + ", ".join(f.name for f in self.model.frames))
+        return int(self.model.getFrameId(frame))
+
+    def full_q(self, q_j: FloatArray, q_gripper_rad: float | None = None) -> FloatArray:
+        """The model's configuration vector for arm joints ``q_j`` (n,), other joints at neutral."""
+        q = self._q_neutral.copy()
+        q[self.joint_q_index] = q_j
+        if q_gripper_rad is not None and self.gripper_q_index is not None:
+            q[self.gripper_q_index] = q_gripper_rad
+        return q
+
+    def clip(self, q_j: FloatArray) -> FloatArray:
+        """Arm joints clipped into the URDF position limits."""
+        return np.clip(q_j, self.lower_rad, self.upper_rad)
+
+    # -- single-configuration primitives (the batch functions and the IK loop build on these) --
+    def _placement(self, q_full: FloatArray, frame_id: int) -> pin.SE3:
+        pin.forwardKinematics(self.model, self._data, q_full)
+        return self._M_world_base * pin.updateFramePlacement(self.model, self._data, frame_id)
+
+    def ee_pose(self, q_j: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(p_world_ee (3,) m, R_world_ee (3, 3)) for one configuration ``q_j`` (n,) rad."""
+        M = self._placement(self.full_q(np.asarray(q_j, dtype=np.float64)), self.ee_frame_id)
+        return np.array(M.translation), np.array(M.rotation)
+
+    def ee_pose_and_jacobian(self, q_j: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(p_world_ee (3,), R_world_ee (3, 3), J (6, n)) at ``q_j``; J world-aligned, see module doc."""
+        q_full = self.full_q(np.asarray(q_j, dtype=np.float64))
+        pin.computeJointJacobians(self.model, self._data, q_full)
+        M = self._M_world_base * pin.updateFramePlacement(self.model, self._data, self.ee_frame_id)
+        J_base = pin.getFrameJacobian(self.model, self._data, self.ee_frame_id, pin.LOCAL_WORLD_ALIGNED)
+        R_wb = self.T_world_base[:3, :3]
+        J = np.empty((6, self.n_joints))
+        J[:3] = R_wb @ J_base[:3, self._joint_v_index]
+        J[3:] = R_wb @ J_base[3:, self._joint_v_index]
+        return np.array(M.translation), np.array(M.rotation), J
+
+    def frame_poses(self, q_j: FloatArray, frame_ids: list[int] | tuple[int, ...],
+                    q_gripper_rad: float | None = None) -> FloatArray:
+        """(K, 4, 4) world poses of the given frames at one configuration (gripper joint optional)."""
+        pin.forwardKinematics(self.model, self._data, self.full_q(np.asarray(q_j, dtype=np.float64),
+                                                                   q_gripper_rad))
+        out = np.empty((len(frame_ids), 4, 4))
+        for k, fid in enumerate(frame_ids):
+            out[k] = (self._M_world_base * pin.updateFramePlacement(self.model, self._data, fid)).homogeneous
+        return out
+
+
+def base_pose(xyz: tuple[float, float, float] | FloatArray,
+              rpy: tuple[float, float, float] | FloatArray) -> FloatArray:
+    """(4, 4) T_world_base from a position (m) and roll-pitch-yaw (rad, R = Rz(y) Ry(p) Rx(r))."""
+    T = np.eye(4)
+    T[:3, :3] = pin.rpy.rpyToMatrix(*(float(a) for a in rpy))
+    T[:3, 3] = np.asarray(xyz, dtype=np.float64)
+    return T
+
+
+def _as_tj(arm: ArmModel, q_tj: FloatArray) -> FloatArray:
+    q = np.asarray(q_tj, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != arm.n_joints:
+        raise ValueError(f"arm {arm.name!r}: expected q of shape (T, {arm.n_joints}), found {q.shape}")
+    return q
+
+
+def fk(arm: ArmModel, q_tj: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Batch forward kinematics of the end-effector frame.
+
+    Args:
+        arm: the arm model.
+        q_tj: (T, n) arm joint positions, rad, recipe order.
+
+    Returns:
+        p_world_ee (T, 3) in m and R_world_ee (T, 3, 3), the EE frame in the world frame.
+    """
+    q = _as_tj(arm, q_tj)
+    p = np.empty((len(q), 3))
+    R = np.empty((len(q), 3, 3))
+    for t in range(len(q)):
+        p[t], R[t] = arm.ee_pose(q[t])
+    return p, R
+
+
+def frame_jacobian(arm: ArmModel, q_j: FloatArray) -> FloatArray:
+    """(6, n) EE Jacobian at ``q_j`` (n,) rad: d(v, w)/dq with v, w in world axes at the EE origin."""
+    return arm.ee_pose_and_jacobian(q_j)[2]
+
+
+def gripper_width(arm: ArmModel, q_gripper_rad: FloatArray | float) -> FloatArray:
+    """Gripper opening g in [0, 1] (0 closed, 1 open) from the joint angle, via ``gripper_range``.
+
+    ``gripper_range = (closed, open)`` in the joint's unit; values beyond it are clipped.
+    """
+    closed, opened = arm.spec.gripper_range
+    g = (np.asarray(q_gripper_rad, dtype=np.float64) - closed) / (opened - closed)
+    return np.clip(g, 0.0, 1.0)
+
+
+def gripper_q_from_width(arm: ArmModel, g: FloatArray | float) -> FloatArray:
+    """The inverse of :func:`gripper_width`: joint angle for an opening g in [0, 1]."""
+    closed, opened = arm.spec.gripper_range
+    return closed + np.clip(np.asarray(g, dtype=np.float64), 0.0, 1.0) * (opened - closed)
+
+
+# ------------------------------------------------------------------------------------------- IK
+@dataclass(frozen=True)
+class IkParams:
+    """Settings of :func:`solve_ik` (damped least squares, Levenberg-Marquardt style).
+
+    ``rot_weight_m_per_rad`` scales the rotation error against the position error in ``pose`` mode:
+    0.1 m/rad means one radian of orientation error costs as much as 10 cm of position error, about
+    the length of an SO-101 gripper, so neither term swamps the other while converging.
+    """
+
+    max_iters: int = 100
+    damping: float = 1e-2
+    """lambda of dq = J^T (J J^T + lambda^2 I)^-1 e (in the weighted error's unit)."""
+    max_step_rad: float = 0.3
+    """Largest joint change per iteration (rad); keeps the linearisation valid far from the goal."""
+    tol_pos_m: float = 1e-4
+    tol_rot_rad: float = 1e-3
+    rot_weight_m_per_rad: float = 0.1
+
+
+@dataclass(frozen=True)
+class IkResult:
+    """Solutions of :func:`solve_ik` for T targets.
+
+    Attributes:
+        q_rad: (T, n) joint solutions, always inside the joint limits.
+        residual: (T,) the error the mode minimises: ``pose``: sqrt(|e_p|^2 + (w * |e_R|)^2) in m with
+            w = ``rot_weight_m_per_rad``; ``position``: |e_p| in m.
+        pos_err_m: (T,) |p_target - p(q)| in m.
+        rot_err_rad: (T,) geodesic angle between R_target and R(q) in rad (nan without rotation targets).
+        success: (T,) the mode's tolerances were met (position only in ``position`` mode).
+        iterations: (T,) iterations used per target.
+    """
+
+    q_rad: FloatArray
+    residual: FloatArray
+    pos_err_m: FloatArray
+    rot_err_rad: FloatArray
+    success: NDArray[np.bool_]
+    iterations: NDArray[np.int64]
+
+
+def _damped_solve(J: FloatArray, e: FloatArray, damping: float) -> FloatArray:
+    """dq = J^T (J J^T + lambda^2 I)^-1 e."""
+    A = J @ J.T + (damping**2) * np.eye(J.shape[0])
+    return J.T @ np.linalg.solve(A, e)
+
+
+_NULLSPACE_RCOND = 1e-3
+"""Singular values below this fraction of the largest count as zero in the null-space projector."""
+_SECONDARY_DAMPING = 0.1
+"""Damping of the secondary (orientation) task in ``position`` mode, rad: it may be sloppy."""
+_SECONDARY_STEP_TOL = 1e-4
+"""``position`` mode stops improving the orientation once its step is this small (rad)."""
+_SECONDARY_MAX_STEP_RAD = 0.05
+"""Cap of one orientation step (rad): small steps keep the second-order drift of the position small."""
+_POLISH_ITERS = 10
+"""The last iterations of ``position`` mode correct the position alone."""
+
+
+def _limited_step(J: FloatArray, e: FloatArray, q: FloatArray, lo: FloatArray, hi: FloatArray,
+                  damping: float) -> FloatArray:
+    """A DLS step for task (J, e) that never leaves the joint limits.
+
+    Joints the step would push past a limit are clamped there, their motion is taken out of the
+    task error, and the remaining joints are solved again (an active set, at most n passes).
+    """
+    n = len(q)
+    fixed = np.zeros(n, dtype=bool)
+    dq_fixed = np.zeros(n)
+    dq = np.zeros(n)
+    for _ in range(n):
+        free = ~fixed
+        if not free.any():
+            return dq_fixed
+        dq = dq_fixed.copy()
+        dq[free] = _damped_solve(J[:, free], e - J[:, fixed] @ dq_fixed[fixed], damping)
+        over = free & (((q + dq) < lo) | ((q + dq) > hi))
+        if not over.any():
+            return dq
+        fixed |= over
+        dq_fixed[over] = np.clip(q + dq, lo, hi)[over] - q[over]
+    return np.clip(q + dq, lo, hi) - q
+
+
+def _secondary_step(J1: FloatArray, J2: FloatArray, e2: FloatArray, q: FloatArray, lo: FloatArray,
+                    hi: FloatArray) -> FloatArray:
+    """A step toward task 2 inside task 1's null space that never leaves the joint limits.
+
+    Joints resting on a limit that the step pushes outward are left out (the null space is taken
+    over the other joints); the step is then shortened, never clamped joint by joint, so it stays
+    in the null space and the secondary task cannot undo the primary one.
+    """
+    n = len(q)
+    free = np.ones(n, dtype=bool)
+    dq = np.zeros(n)
+    for _ in range(n):
+        if not free.any():
+            return np.zeros(n)
+        A1 = J1[:, free]
+        N = np.eye(int(free.sum())) - np.linalg.pinv(A1, rcond=_NULLSPACE_RCOND) @ A1
+        dq = np.zeros(n)
+        dq[free] = N @ _damped_solve(J2[:, free] @ N, e2, _SECONDARY_DAMPING)
+        pushing = free & (((q <= lo + 1e-9) & (dq < 0)) | ((q >= hi - 1e-9) & (dq > 0)))
+        if not pushing.any():
+            break
+        free &= ~pushing
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(dq > 0, (hi - q) / dq, np.where(dq < 0, (lo - q) / dq, np.inf))
+    return float(min(1.0, max(0.0, np.min(room)))) * dq
+
+
+def _rotation_error(R_target: FloatArray, R: FloatArray) -> FloatArray:
+    """World-frame rotation vector taking R to R_target: log(R_target R^T), rad."""
+    return np.asarray(pin.log3(R_target @ R.T))
+
+
+def _solve_one(arm: ArmModel, p_target: FloatArray, R_target: FloatArray | None, q0: FloatArray,
+               mode: IkMode, prm: IkParams) -> tuple[FloatArray, float, float, float, bool, int]:
+    """IK for one target from seed q0: (q, residual, pos_err_m, rot_err_rad, success, iterations)."""
+    q = arm.clip(q0.astype(np.float64, copy=True))
+    lo, hi = arm.lower_rad, arm.upper_rad
+    w = prm.rot_weight_m_per_rad
+    full_pose = mode == "pose" and R_target is not None
+    secondary_done = False
+    pos_err = rot_err = float("nan")
+    it = 0
+    for it in range(prm.max_iters + 1):  # noqa: B007 (the count is returned)
+        p, R, J = arm.ee_pose_and_jacobian(q)
+        e_p = p_target - p
+        e_r = _rotation_error(R_target, R) if R_target is not None else None
+        pos_err = float(np.linalg.norm(e_p))
+        rot_err = float(np.linalg.norm(e_r)) if e_r is not None else float("nan")
+        if it == prm.max_iters or (full_pose and pos_err < prm.tol_pos_m and rot_err < prm.tol_rot_rad):
+            break
+        if full_pose:
+            assert e_r is not None
+            dq = _limited_step(np.vstack([J[:3], w * J[3:]]), np.concatenate([e_p, w * e_r]), q, lo, hi,
+                               prm.damping)
+        else:
+            # Position first; the orientation (if given) only in the position task's null space,
+            # in short steps; the last iterations polish the position alone.
+            dq = _limited_step(J[:3], e_p, q, lo, hi, prm.damping) if pos_err >= prm.tol_pos_m else 0 * q
+            secondary = e_r is not None and not secondary_done and it < prm.max_iters - _POLISH_ITERS
+            if secondary:
+                assert e_r is not None
+                dq2 = _secondary_step(J[:3], J[3:], e_r - J[3:] @ dq, q + dq, lo, hi)
+                size = float(np.max(np.abs(dq2)))
+                if size < _SECONDARY_STEP_TOL:
+                    secondary_done = True
+                else:
+                    dq = dq + dq2 * min(1.0, _SECONDARY_MAX_STEP_RAD / size)
+            if pos_err < prm.tol_pos_m and not secondary:
+                break
+        step = float(np.max(np.abs(dq)))
+        if step > prm.max_step_rad:
+            dq = dq * (prm.max_step_rad / step)
+        q = np.clip(q + dq, lo, hi)
+    if full_pose:
+        residual = float(np.hypot(pos_err, w * rot_err))
+        ok = pos_err < prm.tol_pos_m and rot_err < prm.tol_rot_rad
+    else:
+        residual = pos_err
+        ok = pos_err < prm.tol_pos_m
+    return q, residual, pos_err, rot_err, ok, it
+
+
+def solve_ik(arm: ArmModel, p_world_target: FloatArray, R_world_target: FloatArray | None,
+             q_seed: FloatArray, *, mode: IkMode = "pose", params: IkParams | None = None) -> IkResult:
+    """Damped least-squares IK for a sequence of EE targets, each seeded from the previous solution.
+
+    Args:
+        arm: the arm model.
+        p_world_target: (T, 3) target EE positions in the world frame, m.
+        R_world_target: (T, 3, 3) target EE orientations in the world frame, or None (position only).
+        q_seed: (n,) rad, the seed of the first target (typically the current joint state).
+        mode: ``"pose"`` minimises position and orientation error together (6-D, the rotation
+            weighted by ``params.rot_weight_m_per_rad``); use it for 6+ DOF arms (UR5, Panda) or
+            targets known to be reachable. ``"position"`` is for 5-DOF arms such as the SO-101, which
+            cannot reach every orientation: the position is solved exactly (the primary task) and the
+            orientation, if given, is approached as far as the remaining freedom allows, through the
+            null space of the position Jacobian, so it never costs position accuracy. Success then
+            means the position tolerance is met.
+        params: solver settings.
+
+    Every iterate is clipped into the joint limits, and joints resting on a limit that the step
+    pushes further are frozen for that step, so solutions always respect the limits.
+    """
+    prm = params or IkParams()
+    if mode not in ("pose", "position"):
+        raise ValueError(f"unknown IK mode {mode!r}; valid: pose, position")
+    p_t = np.asarray(p_world_target, dtype=np.float64).reshape(-1, 3)
+    R_t = None if R_world_target is None else np.asarray(R_world_target, dtype=np.float64).reshape(-1, 3, 3)
+    if R_t is not None and len(R_t) != len(p_t):
+        raise ValueError(f"{len(p_t)} position targets but {len(R_t)} rotation targets")
+    q_prev = np.asarray(q_seed, dtype=np.float64).reshape(arm.n_joints)
+    T = len(p_t)
+    q_out = np.empty((T, arm.n_joints))
+    residual, pos_err, rot_err = np.empty(T), np.empty(T), np.empty(T)
+    success = np.zeros(T, dtype=bool)
+    iters = np.zeros(T, dtype=np.int64)
+    for t in range(T):
+        q_prev, residual[t], pos_err[t], rot_err[t], success[t], iters[t] = _solve_one(
+            arm, p_t[t], None if R_t is None else R_t[t], q_prev, mode, prm)
+        q_out[t] = q_prev
+    return IkResult(q_rad=q_out, residual=residual, pos_err_m=pos_err, rot_err_rad=rot_err, success=success,
+                    iterations=iters)
