@@ -38,6 +38,8 @@ class ArmModel:
         gripper_q_index: the gripper joint's index in the configuration vector, or None.
         lower_rad, upper_rad: (n,) joint position limits of the arm joints (from the URDF).
         velocity_limit_rad_s: (n,) joint velocity limits (from the URDF).
+        gripper_limits_rad, gripper_velocity_limit_rad_s: the gripper joint's limits ((0, 0) and 0
+            without a gripper joint).
         T_world_base: (4, 4) homogeneous pose of the URDF root in the world frame.
         ee_frame_id: Pinocchio frame id of ``spec.ee_frame``.
     """
@@ -77,6 +79,15 @@ class ArmModel:
         self.upper_rad: FloatArray = np.asarray(model.upperPositionLimit, dtype=np.float64)[self.joint_q_index]
         self.velocity_limit_rad_s: FloatArray = np.asarray(
             model.velocityLimit, dtype=np.float64)[self._joint_v_index]
+        if self.gripper_q_index is not None:
+            gv = int(model.joints[model.getJointId(spec.gripper_joint)].idx_v)
+            self.gripper_limits_rad: tuple[float, float] = (
+                float(model.lowerPositionLimit[self.gripper_q_index]),
+                float(model.upperPositionLimit[self.gripper_q_index]))
+            self.gripper_velocity_limit_rad_s = float(model.velocityLimit[gv])
+        else:
+            self.gripper_limits_rad = (0.0, 0.0)
+            self.gripper_velocity_limit_rad_s = 0.0
         self._q_neutral: FloatArray = np.asarray(pin.neutral(model), dtype=np.float64)
         self.T_world_base: FloatArray = base_pose(spec.base_xyz, spec.base_rpy)
         self._M_world_base = pin.SE3(self.T_world_base[:3, :3].copy(), self.T_world_base[:3, 3].copy())
@@ -323,7 +334,7 @@ def _solve_one(arm: ArmModel, p_target: FloatArray, R_target: FloatArray | None,
     secondary_done = False
     pos_err = rot_err = float("nan")
     it = 0
-    for it in range(prm.max_iters + 1):  # noqa: B007 (the count is returned)
+    for it in range(prm.max_iters + 1):
         p, R, J = arm.ee_pose_and_jacobian(q)
         e_p = p_target - p
         e_r = _rotation_error(R_target, R) if R_target is not None else None

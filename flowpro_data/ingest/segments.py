@@ -167,7 +167,7 @@ def _step(cur: _Open, kind: str, ev: RawEvent, where: str, origin: int) -> None:
         to_ns = int(ev.payload["to_ns"])
         if not cur.policy_since_ns <= to_ns <= act["intervention_ns"]:
             raise _Reject(
-                f"rollback {iid} at {where}: to_ns={_fmt(to_ns, origin)} is outside the policy's execution in "
+                f"rollback {iid} at {where}: to_ns ({_fmt(to_ns, origin)}) is outside the policy's execution in "
                 f"this episode [{_fmt(cur.policy_since_ns, origin)}, {_fmt(act['intervention_ns'], origin)}]")
         act.update(stage="rolled_back", to_ns=to_ns)
     elif kind == "teleop_start":
