@@ -38,6 +38,7 @@ class LogSpec:
     jitter_ns: int = 300_000
     events: list[tuple[float, dict[str, Any]]] | None = None  # override: (t_s from log start, payload)
     state_hook: Callable[[int, np.ndarray], np.ndarray | None] | None = None  # (t_ns, q) -> q or None to drop
+    stamp_hook: Callable[[int, int], int] | None = None  # (message number, stamp_ns) -> stamp_ns for /joint_states
     camera_hook: Callable[[str, int, bytes], bytes | None] | None = None
     stop_at_s: float | None = None  # stop writing there (events included) and leave the file unfinished
     metadata: dict[str, str] | None = None
@@ -97,6 +98,8 @@ def write_log(path: Path, spec: LogSpec | None = None, seed: int = 0) -> LogTrut
     for k in range(int(total_s * spec.state_rate) + 1):
         t = T0_NS + int(k * S / spec.state_rate)
         stamp = t + int(rng.normal(0, spec.jitter_ns)) if spec.jitter_ns else t
+        if spec.stamp_hook is not None:
+            stamp = spec.stamp_hook(k, stamp)
         items.append((t + 500_000, 0, "js", stamp))
     for k in range(int(total_s * 50) + 1):
         items.append((T0_NS + k * 20_000_000 + 100_000, 1, "act", None))
@@ -122,7 +125,7 @@ def write_log(path: Path, spec: LogSpec | None = None, seed: int = 0) -> LogTrut
         elif kind == "event":
             rec.raw_event(t, extra)
         else:
-            ok, jpg = cv2.imencode(".jpg", textured_frame(*spec.size, extra))
+            _, jpg = cv2.imencode(".jpg", textured_frame(*spec.size, extra))
             data = jpg.tobytes()
             if spec.camera_hook is not None:
                 data = spec.camera_hook(kind, extra, data)
