@@ -89,6 +89,7 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
     if not pieces:
         raise LogError("no frames could be ingested: " + "; ".join(errors + warnings[-3:] or ["log is empty"]),
                        path=source.name)
+    _check_camera_sizes(streams, opts.video, source.name)
     cameras = _encode_videos(reader, streams, pieces, part_dir, opts, warnings)
     record = _save(part_dir, source, sha256, pieces, interventions, cameras, streams, warnings, errors,
                    reader.problems.recovered, time.perf_counter() - t0)
@@ -242,6 +243,18 @@ def _encode_videos(reader: LogReader, streams: LogStreams, pieces: list[_Piece],
                     "frames": job.frames_written,
                     "stats": [{k: np.asarray(v).tolist() for k, v in s.items()} for s in job.stats]})
     return out
+
+
+SVTAV1_MIN_SIDE = 32
+"""SVT-AV1 (lerobot's default codec) aborts the whole process on frames much smaller than this."""
+
+
+def _check_camera_sizes(streams: LogStreams, video: VideoSettings, path: str) -> None:
+    for cam in streams.cameras:
+        if video.codec == "libsvtav1" and min(cam.height, cam.width) < SVTAV1_MIN_SIDE:
+            raise LogError(f"camera images are {cam.height}x{cam.width}; the AV1 encoder needs at least "
+                           f"{SVTAV1_MIN_SIDE}x{SVTAV1_MIN_SIDE} (use --codec h264 for tiny images)",
+                           path=path, topic=cam.topic)
 
 
 def _safe(name: str) -> str:

@@ -240,6 +240,7 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
 
     if ok_parts:
         _assemble(out, stage, ok_parts, reports, report, recipe, video, append, cfg)
+    shutil.rmtree(stage, ignore_errors=True)  # every part is accounted for: nothing left to resume
     if cfg.report is not None:
         cfg.report.parent.mkdir(parents=True, exist_ok=True)
         cfg.report.write_text(report.to_json())
@@ -281,5 +282,4 @@ def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path]], reports:
     if out.exists():
         os.replace(out, stage / "old")
     os.replace(build, out)
-    shutil.rmtree(stage, ignore_errors=True)
     report.dataset_written = True

@@ -18,12 +18,16 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from flowpro_data.errors import RecipeError
-from flowpro_data.kinematics import ArmModel, gripper_q_from_width, gripper_width, solve_ik
+from flowpro_data.kinematics import ArmModel, gripper_q_from_width, gripper_width
 from flowpro_data.recipe import Recipe, load_recipe
 from flowpro_data.sim import scene
 from flowpro_data.sim.scene import CubeState, FloatArray, Placement
 
 N_ARMS = 2
+HOME_ARM_Q_RAD = (0.0, -1.0, 0.6, 1.5, 0.0)
+"""The rest pose of an SO-101 (rad): the EE about 18 cm in front of the base, 11 cm up, tilted 27 deg."""
+HOME_GRIP = 0.6
+"""Normalised gripper opening at rest."""
 
 
 @dataclass(frozen=True)
@@ -154,15 +158,14 @@ class BimanualSim:
 
     # ------------------------------------------------------------------------------ set-up
     def _home_configuration(self) -> FloatArray:
-        """Both arms raised above the table in front of their bases, pointing down, gripper half open."""
+        """Both arms at ``HOME_ARM_Q_RAD`` (clipped into their limits), grippers at ``HOME_GRIP``."""
         q = np.zeros(len(self.lower_rad))
         for arm, sl, gi in zip(self.arms, self.arm_slices, self.gripper_index, strict=True):
-            base = arm.T_world_base[:3, 3]
-            p = base + np.array([0.12, 0.0, 0.14])
-            seed = np.clip(np.array([0.0, -1.0, 1.0, 1.2, 0.0])[: arm.n_joints], arm.lower_rad, arm.upper_rad)
-            sol = solve_ik(arm, p[None], down_rotation(0.0)[None], seed, mode="position")
-            q[sl] = sol.q_rad[0]
-            q[gi] = float(gripper_q_from_width(arm, 0.6))
+            home = np.zeros(arm.n_joints)
+            k = min(arm.n_joints, len(HOME_ARM_Q_RAD))
+            home[:k] = HOME_ARM_Q_RAD[:k]
+            q[sl] = arm.clip(home)
+            q[gi] = float(gripper_q_from_width(arm, HOME_GRIP))
         return q
 
     @property

@@ -7,7 +7,7 @@ The bin stands between the two arms, so each arm has to carry the cube sideways 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Final
 
 import numpy as np
@@ -104,7 +104,7 @@ class CubeState:
 
     T_world_cube: FloatArray
     held_by: int = -1
-    T_ee_cube: FloatArray = np.eye(4)  # noqa: RUF009 (never mutated; states are replaced whole)
+    T_ee_cube: FloatArray = field(default_factory=lambda: np.eye(4))
     vz_m_s: float = 0.0
 
     @property

@@ -272,3 +272,14 @@ def test_sigkill_mid_ingest_leaves_nothing_visible_and_a_rerun_completes(tmp_pat
     ds = LeRobotDataset("flowpro/ds", root=out, video_backend="pyav")
     assert ds.num_episodes == 24
     assert not staging_dir(out).exists()
+
+
+def test_images_too_small_for_av1_are_refused_not_crashed(tmp_path: Path) -> None:
+    log = tmp_path / "a.mcap"
+    write_log(log, LogSpec(size=(16, 16)))
+    code, rep = run(tmp_path, log)
+    assert code == 2
+    assert "topic /camera/top/compressed: camera images are 16x16; the AV1 encoder needs at least 32x32" in \
+        rep["logs"][0]["errors"][0]
+    code, _ = run(tmp_path, log, extra=("--codec", "h264"))
+    assert code == 0
