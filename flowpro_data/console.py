@@ -6,11 +6,8 @@ import logging
 import os
 import sys
 from collections.abc import Iterable, Iterator
-from typing import TypeVar
 
 from tqdm.auto import tqdm
-
-T = TypeVar("T")
 
 LOGGER_NAME = "flowpro"
 
@@ -35,7 +32,7 @@ def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
-def progress(iterable: Iterable[T], *, desc: str, total: int | None = None, unit: str = "it",
+def progress[T](iterable: Iterable[T], *, desc: str, total: int | None = None, unit: str = "it",
              disable: bool | None = None) -> Iterator[T]:
     """A tqdm bar on stderr; silent when stderr is not a terminal or FLOWPRO_NO_PROGRESS is set."""
     if disable is None:

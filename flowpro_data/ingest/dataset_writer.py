@@ -192,8 +192,9 @@ class DatasetAssembler:
         self._add_interventions(record, ivid_map, first_episode)
         self.new_episodes += len(lengths)
         self.flowpro_meta["sources"].append({
-            "log": record["source"], "sha256": record["sha256"], "episodes": [first_episode, first_episode + len(lengths) - 1],
-            "frames": n, "interventions": len(ivid_map), "ingested_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "log": record["source"], "sha256": record["sha256"],
+            "episodes": [first_episode, first_episode + len(lengths) - 1], "frames": n,
+            "interventions": len(ivid_map), "ingested_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         })
         return {"episodes": len(lengths), "frames": n, "interventions": len(ivid_map),
                 "first_episode": first_episode}

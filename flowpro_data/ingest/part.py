@@ -83,7 +83,7 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
             raise LogError("the log has no events and no task: pass --task, set 'task' in the recipe, or "
                            f"record an MCAP metadata record {profile.METADATA_NAME!r} with a 'task' key",
                            path=source.name)
-        for si, seg in enumerate(ep.segments):
+        for si in range(len(ep.segments)):
             pieces += _resample_segment(ep, si, streams, recipe, opts, warnings)
     interventions = _locate_interventions(plan.episodes, pieces, warnings)
     if not pieces:

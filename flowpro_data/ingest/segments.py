@@ -72,7 +72,7 @@ class EventPlan:
     warnings: tuple[str, ...] = ()
 
 
-class _Reject(Exception):
+class _RejectError(Exception):
     pass
 
 
@@ -134,7 +134,7 @@ def plan_episodes(events: list[RawEvent], t_first_ns: int, t_last_ns: int, *, de
                 cur = None
             else:
                 _step(cur, kind, ev, where, t_first_ns)
-        except _Reject as exc:
+        except _RejectError as exc:
             cur.error = str(exc)
     if cur is not None:
         if cur.error is not None:
@@ -151,32 +151,32 @@ def _step(cur: _Open, kind: str, ev: RawEvent, where: str, origin: int) -> None:
     act = cur.active
     if kind == "intervention":
         if act is not None:
-            raise _Reject(f"nested interventions: intervention {iid} at {where} while intervention "
+            raise _RejectError(f"nested interventions: intervention {iid} at {where} while intervention "
                           f"{act['id']} is still open (expected teleop_end {act['id']} first)")
         if any(iv.id == iid for iv in cur.interventions):
-            raise _Reject(f"intervention id {iid} at {where} is used twice in the episode")
+            raise _RejectError(f"intervention id {iid} at {where} is used twice in the episode")
         cur.active = {"id": iid, "stage": "stopped", "intervention_ns": ev.t_ns}
         return
     if act is None or act["id"] != iid:
         expected = {"rollback": "intervention", "teleop_start": "rollback", "teleop_end": "teleop_start"}[kind]
-        raise _Reject(f"{kind} {iid} at {where} without {expected} {iid} before it")
+        raise _RejectError(f"{kind} {iid} at {where} without {expected} {iid} before it")
     stage = act["stage"]
     if kind == "rollback":
         if stage != "stopped":
-            raise _Reject(f"second rollback for intervention {iid} at {where}")
+            raise _RejectError(f"second rollback for intervention {iid} at {where}")
         to_ns = int(ev.payload["to_ns"])
         if not cur.policy_since_ns <= to_ns <= act["intervention_ns"]:
-            raise _Reject(
+            raise _RejectError(
                 f"rollback {iid} at {where}: to_ns ({_fmt(to_ns, origin)}) is outside the policy's execution in "
                 f"this episode [{_fmt(cur.policy_since_ns, origin)}, {_fmt(act['intervention_ns'], origin)}]")
         act.update(stage="rolled_back", to_ns=to_ns)
     elif kind == "teleop_start":
         if stage != "rolled_back":
-            raise _Reject(f"teleop_start {iid} at {where} without rollback {iid} before it")
+            raise _RejectError(f"teleop_start {iid} at {where} without rollback {iid} before it")
         act.update(stage="teleop", teleop_start_ns=ev.t_ns)
     elif kind == "teleop_end":
         if stage != "teleop":
-            raise _Reject(f"teleop_end {iid} at {where} without teleop_start {iid} before it")
+            raise _RejectError(f"teleop_end {iid} at {where} without teleop_start {iid} before it")
         _finish_intervention(cur, act, ev.t_ns)
 
 

@@ -72,11 +72,11 @@ def look_at(eye: FloatArray, target: FloatArray, up: FloatArray) -> FloatArray:
     return T
 
 
-TOP_CAMERA_POSE: Final = look_at(np.array([-0.20, 0.0, 0.62]), np.array([0.20, 0.0, 0.0]),
+TOP_CAMERA_POSE: Final = look_at(np.array([-0.17, 0.0, 0.60]), np.array([0.20, 0.0, 0.0]),
                                  np.array([0.0, 0.0, 1.0]))
-TOP_HFOV_DEG: Final = 72.0
+TOP_HFOV_DEG: Final = 76.0
 WRIST_HFOV_DEG: Final = 80.0
-T_EE_WRIST_CAM: Final = look_at(np.array([0.0, 0.045, -0.085]), np.array([0.0, -0.01, 0.06]),
+T_EE_WRIST_CAM: Final = look_at(np.array([0.0, 0.055, -0.105]), np.array([0.0, -0.01, 0.08]),
                                 np.array([0.0, 1.0, 0.0]))
 """The wrist camera in the EE frame: on the wrist, 8.5 cm behind the jaw centre, looking past the jaws."""
 
@@ -96,18 +96,19 @@ def wood_texture(seed: int = 7) -> np.ndarray:
         small = rng.random((cells_v, cells_u)).astype(np.float32)
         return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
 
-    low = smooth_noise(6, 10)
-    mid = smooth_noise(40, 60)
+    low = smooth_noise(5, 9)
+    mid = smooth_noise(24, 40)
+    streak = smooth_noise(max(h // 60, 2), w // 2)  # long along the boards (rows), thin across
     fine = smooth_noise(h // 3, w // 3)
     u = np.arange(w, dtype=np.float32)[None, :]
     v = np.arange(h, dtype=np.float32)[:, None]
     board_px = 120
     board = (u // board_px).astype(np.int32)
-    phase = 2 * np.pi * (u / 9.0 + 3.0 * low + 0.8 * mid + 0.002 * v)
-    grain = 0.5 + 0.5 * np.sin(phase)
-    grain = grain**3
-    tint = rng.uniform(0.85, 1.1, size=int(board.max()) + 1).astype(np.float32)[board]
-    shade = (0.78 + 0.14 * grain + 0.10 * (fine - 0.5)) * tint
+    offset = rng.uniform(0, 50, size=int(board.max()) + 1).astype(np.float32)[board]
+    phase = 2 * np.pi * ((u + offset) / 23.0 + 1.6 * low + 0.35 * mid)
+    grain = (0.5 + 0.5 * np.sin(phase)) ** 4
+    tint = rng.uniform(0.82, 1.12, size=int(board.max()) + 1).astype(np.float32)[board]
+    shade = (0.80 + 0.16 * grain - 0.18 * (streak - 0.5) + 0.08 * (fine - 0.5)) * tint
     seam = (u % board_px) < 2
     shade = np.where(seam, 0.45, shade)
     base = np.array([88.0, 136.0, 182.0], dtype=np.float32)  # BGR light oak
@@ -277,10 +278,11 @@ class SceneRenderer:
         seg_style: list[tuple[float, FloatArray]] = []
         p_ee, R_ee = self.sim.ee_poses()
         widths = self.sim.gripper_widths()
+        own_arm = {"left_wrist": 0, "right_wrist": 1}.get(name, -1)
         for i, pts in enumerate(self._arm_points()):
             color = ARM_BGR[i % len(ARM_BGR)]
             palm = p_ee[i] - 0.07 * R_ee[i][:, 2]
-            chain = [*list(pts), palm]
+            chain = [*list(pts), palm] if i != own_arm else []  # a wrist camera sees only its own jaws
             for k in range(len(chain) - 1):
                 seg_a.append(chain[k])
                 seg_b.append(chain[k + 1])

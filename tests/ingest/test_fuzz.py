@@ -6,6 +6,7 @@ dataset that lerobot loads, and no staging directory is left behind.
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import tempfile
 from pathlib import Path
@@ -32,10 +33,8 @@ def base_log(tmp_path_factory: pytest.TempPathFactory) -> bytes:
 
 def check_ingest(log: Path, workdir: Path) -> None:
     out = workdir / "ds"
-    try:
+    with contextlib.suppress(FlowproError):  # the property: nothing else escapes
         run_ingest(IngestConfig(inputs=(str(log),), out=out))
-    except FlowproError:
-        pass
     assert not staging_dir(out).exists()
     if out.exists():
         ds = LeRobotDataset("flowpro/ds", root=out, video_backend="pyav")
@@ -73,7 +72,7 @@ def edit_events(events: list[tuple[float, dict[str, Any]]], edits: list[tuple[An
         if not events:
             break
         i %= len(events)
-        t, p = events[i]
+        _, p = events[i]
         if op == "drop":
             events.pop(i)
         elif op == "retype":

@@ -214,3 +214,42 @@ def test_log_without_events_is_one_demonstration(tmp_path: Path, capsys: pytest.
     write_log(tmp_path / "meta.mcap", LogSpec(with_events=False, cameras=(), metadata={"task": "wipe"}), seed=5)
     assert ingest_main([str(tmp_path / "meta.mcap"), "--out", str(tmp_path / "m"), "-q"]) == 0
     assert load(tmp_path / "m")[0]["task"] == "wipe"
+
+
+LEADER_FOLLOWER_RECIPE = """
+name = "leader_follower"
+task = "fold the towel"
+[dataset]
+fps = 25
+[topics]
+state = ["/robot/arm_left_follow/joint_states", "/robot/arm_right_follow/joint_states"]
+action = ["/robot/arm_left_lead/joint_states", "/robot/arm_right_lead/joint_states"]
+state_joints = ["l1", "l2", "r1", "r2"]
+action_joints = ["l1", "l2", "r1", "r2"]
+[cameras]
+"""
+
+
+def test_state_and_action_assembled_from_several_topics(tmp_path: Path) -> None:
+    from flowpro_data.recorder import Recorder
+
+    recipe = tmp_path / "lf.toml"
+    recipe.write_text(LEADER_FOLLOWER_RECIPE)
+    log = tmp_path / "lf.mcap"
+    t0 = 1_000_000_000_000
+    with Recorder(log) as rec:
+        for k in range(401):  # 2 s at 200 Hz
+            t = t0 + k * 5_000_000
+            rec.joint_state(t, ["l2", "l1"], [k, -k], topic="/robot/arm_left_follow/joint_states")
+            rec.joint_state(t, ["r1", "r2"], [2 * k, 3 * k], topic="/robot/arm_right_follow/joint_states")
+            rec.action(t, ["l1", "l2"], [0.5, 0.25], topic="/robot/arm_left_lead/joint_states")
+            rec.action(t, ["r1", "r2"], [1.5, 1.25], topic="/robot/arm_right_lead/joint_states")
+    out = tmp_path / "ds"
+    assert ingest_main([str(log), "--out", str(out), "--recipe", str(recipe), "-q"]) == 0
+    ds = load(out)
+    assert ds.fps == 25 and ds.num_frames == 51 and not ds.meta.video_keys
+    assert ds.meta.features["observation.state"]["names"] == ["l1", "l2", "r1", "r2"]
+    s = ds[4]["observation.state"].tolist()  # frame 4 = 0.16 s = sample 32
+    assert s == [-32.0, 32.0, 64.0, 96.0]
+    assert ds[4]["action"].tolist() == [0.5, 0.25, 1.5, 1.25]
+    assert ds[0]["task"] == "fold the towel"
