@@ -89,12 +89,10 @@ class CameraEncoder(threading.Thread):
         self.queue: queue.Queue[object] = queue.Queue(maxsize=queue_size)
         self.needed = np.zeros(int(job.frame_src.max()) + 1 if len(job.frame_src) else 0, dtype=bool)
         self.needed[job.frame_src] = True
-        sample_at: dict[int, tuple[int, int]] = {}
-        for p, (a, b) in enumerate(job.piece_bounds):
-            for j, k in enumerate(sample_indices(b - a)):
-                sample_at[a + k] = (p, j)
-        self._sample_at = sample_at
-        self._samples: list[list[np.ndarray]] = [[] for _ in job.piece_bounds]
+        # lerobot samples ~100 frames per episode for image stats; we take the same frames as they pass
+        self._sample_at = {a + k for a, b in job.piece_bounds for k in sample_indices(b - a)}
+        self._piece_end = {b: p for p, (_, b) in enumerate(job.piece_bounds)}
+        self._samples: list[np.ndarray] = []
 
     def wants(self, ordinal: int) -> bool:
         return ordinal < len(self.needed) and bool(self.needed[ordinal])
@@ -130,16 +128,17 @@ class CameraEncoder(threading.Thread):
                 while k < n and job.frame_src[k] == ordinal:
                     writer.write_bgr(img)
                     if k in self._sample_at:
-                        p, _ = self._sample_at[k]
                         rgb_chw = cv2.cvtColor(img, cv2.COLOR_BGR2RGB).transpose(2, 0, 1)
-                        self._samples[p].append(auto_downsample_height_width(rgb_chw).copy())
+                        self._samples.append(auto_downsample_height_width(rgb_chw).copy())
                     k += 1
+                    if k in self._piece_end:  # an episode is complete: its stats, then free the samples
+                        job.stats.append(image_stats(np.stack(self._samples)))
+                        self._samples = []
             writer.close()
             job.frames_written = writer.frames
             if replaced:
                 job.warnings.append(f"camera {job.name}: {replaced} frame(s) failed to decode and were replaced "
                                     "by the previous frame")
-            job.stats = [image_stats(np.stack(s)) for s in self._samples]
         except BaseException as exc:  # re-raised in the producer thread
             job.error = exc
             while self.queue.get() is not _STOP:  # keep draining so the producer never blocks
