@@ -1,0 +1,1 @@
+"""Pair building: alignment of failed states to the correction, synthetic preferred chunks, batch mixing."""
