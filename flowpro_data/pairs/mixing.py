@@ -70,8 +70,9 @@ def batch_quotas(fractions: Mapping[str, float], sizes: Mapping[str, int], batch
                      f"{', '.join(kept)} in proportion")
         frac = {b: kept.get(b, 0.0) / total for b in BUFFERS}
     raw = {b: frac[b] * batch_size for b in BUFFERS}
-    quota = {b: int(math.floor(raw[b])) for b in BUFFERS}
-    for b in sorted(BUFFERS, key=lambda b: (-(raw[b] - quota[b]), BUFFERS.index(b)))[: batch_size - sum(quota.values())]:
+    quota = {b: math.floor(raw[b]) for b in BUFFERS}
+    by_remainder = sorted(BUFFERS, key=lambda b: (-(raw[b] - quota[b]), BUFFERS.index(b)))
+    for b in by_remainder[: batch_size - sum(quota.values())]:
         quota[b] += 1
     for b in BUFFERS:
         if 0 < sizes.get(b, 0) < quota[b]:

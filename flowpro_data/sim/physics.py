@@ -154,6 +154,7 @@ class BimanualSim:
         self.cube = CubeState.resting(Placement(0.2, 0.2, 0.0))
         self.interaction_enabled = True
         """When False (the operator's rewind) the grippers neither grasp nor release."""
+        self._version = 0
         self._ee_cache: tuple[int, FloatArray, FloatArray] | None = None
 
     # ------------------------------------------------------------------------------ set-up
@@ -167,6 +168,11 @@ class BimanualSim:
             q[sl] = arm.clip(home)
             q[gi] = float(gripper_q_from_width(arm, HOME_GRIP))
         return q
+
+    @property
+    def state_version(self) -> int:
+        """Changes whenever the joints may have changed (tick, reset, restore): a key for caches."""
+        return self._version
 
     @property
     def n_joints(self) -> int:
@@ -184,7 +190,7 @@ class BimanualSim:
         self.qd_rad_s = np.zeros(self.n_joints)
         self.cube = CubeState.resting(placement)
         self.interaction_enabled = True
-        self._ee_cache = None
+        self._version += 1
         return self.observation()
 
     def snapshot(self) -> SimSnapshot:
@@ -197,17 +203,17 @@ class BimanualSim:
     def restore(self, snap: SimSnapshot) -> None:
         """Restore joints and cube (not the clock: time only moves forward)."""
         self.q_rad, self.qd_rad_s, self.cube = snap.q_rad.copy(), snap.qd_rad_s.copy(), snap.cube
-        self._ee_cache = None
+        self._version += 1
 
     # ------------------------------------------------------------------------------ kinematics
     def ee_poses(self) -> tuple[FloatArray, FloatArray]:
-        """(p_world_ee (2, 3) m, R_world_ee (2, 3, 3)) at the current joint state (cached per tick)."""
-        if self._ee_cache is None or self._ee_cache[0] != self.tick_count:
+        """(p_world_ee (2, 3) m, R_world_ee (2, 3, 3)) at the current joint state (cached)."""
+        if self._ee_cache is None or self._ee_cache[0] != self._version:
             p = np.empty((N_ARMS, 3))
             R = np.empty((N_ARMS, 3, 3))
             for i, (arm, sl) in enumerate(zip(self.arms, self.arm_slices, strict=True)):
                 p[i], R[i] = arm.ee_pose(self.q_rad[sl])
-            self._ee_cache = (self.tick_count, p, R)
+            self._ee_cache = (self._version, p, R)
         return self._ee_cache[1], self._ee_cache[2]
 
     def T_world_ee(self, arm_index: int) -> FloatArray:

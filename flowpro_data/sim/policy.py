@@ -43,12 +43,12 @@ class BlindSpot:
     ``grasp_miss_m`` short of the cube (toward the arm's base), ramping up over the first
     ``ramp_m`` beyond the border, and it closes on air. Separately, when it starts carrying from
     farther out than ``place_abs_y_min_m`` it releases ``place_miss_m`` short of the bin centre,
-    outside the bin. With the default ranges this fails about 40 % of in-distribution placements
-    and about 65 % of out-of-distribution ones (measured in tests/sim).
+    outside the bin. With the default ranges :meth:`fails` covers about 40 % of in-distribution
+    placements and about 67 % of out-of-distribution ones (tests/sim checks both).
     """
 
-    comfort_x_max_m: float = 0.25
-    comfort_abs_y_m: tuple[float, float] = (0.18, 0.34)
+    comfort_x_max_m: float = 0.255
+    comfort_abs_y_m: tuple[float, float] = (0.165, 0.34)
     grasp_miss_m: float = 0.045
     ramp_m: float = 0.01
     place_abs_y_min_m: float = 0.30
@@ -163,9 +163,11 @@ class ScriptedAgent:
             self._stage = None
         self._last_t = obs.t_s
         stage, arm = self.stage_of(obs)
-        plan_done = self._plan is not None and self._plan.done(obs.t_s - self._plan_t0)
-        if self._stage != (stage, arm) or self._plan is None or (plan_done and stage == "grasp"):
-            if not (stage == "wait" and self._plan is not None and self._stage is not None):
+        if self._plan is None or self._stage is None:
+            self._replan(obs, stage, arm)
+        elif stage != "wait":  # while the cube falls, the current plan just goes on
+            retry = stage == "grasp" and self._plan.done(obs.t_s - self._plan_t0)
+            if self._stage != (stage, arm) or retry:
                 self._replan(obs, stage, arm)
         assert self._plan is not None and self._stage is not None
         active = self._stage[1]

@@ -78,15 +78,16 @@ TOP_HFOV_DEG: Final = 76.0
 WRIST_HFOV_DEG: Final = 80.0
 T_EE_WRIST_CAM: Final = look_at(np.array([0.0, 0.055, -0.105]), np.array([0.0, -0.01, 0.08]),
                                 np.array([0.0, 1.0, 0.0]))
-"""The wrist camera in the EE frame: on the wrist, 8.5 cm behind the jaw centre, looking past the jaws."""
+"""The wrist camera in the EE frame: 10.5 cm behind the jaw centre and 5.5 cm to the side (EE y),
+looking past the jaw tips; the jaws show at the bottom of its image."""
 
 
 @cache
 def wood_texture(seed: int = 7) -> np.ndarray:
     """The table's texture, BGR uint8, rows along world x, columns along world y, 1 mm per pixel.
 
-    Boards 12 cm wide with wavy grain, knots of darker colour, per-board tint and dark seams;
-    generated from a fixed seed so every run draws the same table.
+    Boards 12 cm wide with wavy grain, long streaks along the boards, per-board tint and dark
+    seams; generated from a fixed seed so every run draws the same table.
     """
     h = round((scene.TABLE_X_M[1] - scene.TABLE_X_M[0]) / TEXTURE_M_PER_PX)
     w = round((scene.TABLE_Y_M[1] - scene.TABLE_Y_M[0]) / TEXTURE_M_PER_PX)
@@ -101,7 +102,6 @@ def wood_texture(seed: int = 7) -> np.ndarray:
     streak = smooth_noise(max(h // 60, 2), w // 2)  # long along the boards (rows), thin across
     fine = smooth_noise(h // 3, w // 3)
     u = np.arange(w, dtype=np.float32)[None, :]
-    v = np.arange(h, dtype=np.float32)[:, None]
     board_px = 120
     board = (u // board_px).astype(np.int32)
     offset = rng.uniform(0, 50, size=int(board.max()) + 1).astype(np.float32)[board]
@@ -222,6 +222,10 @@ class SceneRenderer:
         self._top_table = draw_table(self.camera("top")) if "top" in cameras else None
         self._frame_ids = [tuple(arm.frame_id(f) for f in _LINK_FRAMES) for arm in sim.arms]
         self._bin_quads, self._bin_normals = _bin_quads()
+        self._bin_centres = self._bin_quads.mean(axis=1)
+        self._bin_colors = [(_shade(BIN_BGR * (0.8 if k == 0 else 1.0), n), _shade(BIN_BGR, -n))
+                            for k, n in enumerate(self._bin_normals)]
+        """Per bin quad: its colour seen from outside and from inside the bin."""
         self._arm_state: tuple[int, list[FloatArray]] | None = None
 
     def camera(self, name: str) -> Camera:
@@ -234,12 +238,12 @@ class SceneRenderer:
         raise ValueError(f"unknown camera {name!r}; valid: {', '.join(CAMERAS)}")
 
     def _arm_points(self) -> list[FloatArray]:
-        """Per arm: the link chain (K, 3) in the world, cached per physics tick."""
-        tick = self.sim.tick_count
-        if self._arm_state is None or self._arm_state[0] != tick:
+        """Per arm: the link chain (K, 3) in the world, cached per simulator state."""
+        version = self.sim.state_version
+        if self._arm_state is None or self._arm_state[0] != version:
             pts = [arm.frame_poses(self.sim.q_rad[sl], ids)[:, :3, 3]
                    for arm, sl, ids in zip(self.sim.arms, self.sim.arm_slices, self._frame_ids, strict=True)]
-            self._arm_state = (tick, pts)
+            self._arm_state = (version, pts)
         return self._arm_state[1]
 
     def _table(self, name: str, cam: Camera) -> np.ndarray:
@@ -259,10 +263,9 @@ class SceneRenderer:
         quad_colors: list[tuple[float, float, float]] = []
         # the bin (the floor is drawn first: it lies on the table)
         for k in range(len(self._bin_quads)):
-            corners, normal = self._bin_quads[k], self._bin_normals[k]
-            seen = normal if k == 0 or float(normal @ (eye - corners.mean(axis=0))) > 0 else -normal
-            quads.append(corners)
-            quad_colors.append(_shade(BIN_BGR * (0.8 if k == 0 else 1.0), seen))
+            outside = k == 0 or float(self._bin_normals[k] @ (eye - self._bin_centres[k])) > 0
+            quads.append(self._bin_quads[k])
+            quad_colors.append(self._bin_colors[k][0 if outside else 1])
         # the cube: faces turned toward the camera
         T_cube = self.sim.cube.T_world_cube
         half = scene.CUBE_SIZE_M / 2
