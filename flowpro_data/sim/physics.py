@@ -267,6 +267,7 @@ class BimanualSim:
         self.q_rad = q_new
         self.qd_rad_s = (q_new - q_prev) / dt
         self.tick_count += 1
+        self._version += 1
         self._update_cube(q_prev)
 
     def _update_cube(self, q_prev: FloatArray) -> None:
@@ -294,6 +295,7 @@ class BimanualSim:
                     q = self.q_rad.copy()
                     q[gi] = contact
                     self.q_rad = q
+                    self._version += 1
                     T_ee = self.T_world_ee(i)
                     self.cube = CubeState(T_world_cube=cube.T_world_cube, held_by=i,
                                           T_ee_cube=np.linalg.inv(T_ee) @ cube.T_world_cube)
