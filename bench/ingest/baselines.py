@@ -129,3 +129,24 @@ def encode_only(jobs: list[tuple[list[bytes], np.ndarray, tuple[int, int]]], wor
         for a in args:
             _encode_camera(*a)
     return sum(len(j[1]) for j in jobs)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python bench/ingest/baselines.py add_frame OUT LOG...``: run the add_frame converter in a process."""
+    import sys
+
+    from flowpro_data.recipe import inferred_recipe
+
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) < 3 or args[0] != "add_frame":
+        print("usage: baselines.py add_frame OUT LOG...", file=sys.stderr)
+        return 2
+    recipe = inferred_recipe()
+    recipe = Recipe(**{**recipe.__dict__, "task": "pick up the cube and place it in the bin"})
+    frames = convert_with_add_frame([Path(p) for p in args[2:]], Path(args[1]), recipe)
+    print(frames)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

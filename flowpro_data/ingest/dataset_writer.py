@@ -20,7 +20,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from lerobot.configs.video import VideoEncoderConfig
-from lerobot.datasets.compute_stats import compute_episode_stats
+from lerobot.datasets.compute_stats import compute_episode_stats, get_feature_stats
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.datasets.feature_utils import get_hf_features_from_features
 from lerobot.datasets.io_utils import write_info
@@ -57,6 +57,12 @@ INTERVENTIONS_SCHEMA = pa.schema([
     ("session_success", pa.bool_()),
 ])
 """meta/interventions.parquet: one row per intervention (contract 2; datasets/README.md)."""
+
+
+def image_stats(samples_rgb_chw: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-channel stats of sampled (N, 3, H, W) uint8 frames in [0, 1], shaped (3, 1, 1) as lerobot stores them."""
+    stats = get_feature_stats(samples_rgb_chw, axis=(0, 2, 3), keepdims=True)
+    return {k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in stats.items()}
 
 
 def camera_key(name: str) -> str:
@@ -186,8 +192,7 @@ class DatasetAssembler:
                 metadata[f"videos/{key}/file_index"] = file
                 metadata[f"videos/{key}/from_timestamp"] = a / fps
                 metadata[f"videos/{key}/to_timestamp"] = b / fps
-                stats[key] = {k: np.asarray(v, dtype=np.float64 if k != "count" else np.int64)
-                              for k, v in cam["stats"][p].items()}
+                stats[key] = image_stats(np.load(part_dir / cam["stats_samples"][p]))
             self.meta.save_episode(first_episode + p, int(lengths[p]), [ep["task"]], stats, metadata)
         self._add_interventions(record, ivid_map, first_episode)
         self.new_episodes += len(lengths)

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from flowpro_data import profile
-from flowpro_data.errors import LogError
+from flowpro_data.console import get_logger
+from flowpro_data.errors import FlowproError, LogError
 from flowpro_data.ingest.reader import Decoders, LogReader
 from flowpro_data.ingest.resample import (
     contiguous_runs,
@@ -40,6 +43,7 @@ from flowpro_data.recipe import Recipe, VideoSettings
 
 PART_JSON = "part.json"
 PART_ARRAYS = "frames.npz"
+log = get_logger("ingest")
 
 
 @dataclass(frozen=True)
@@ -241,7 +245,7 @@ def _encode_videos(reader: LogReader, streams: LogStreams, pieces: list[_Piece],
                            path=reader.source.name)
         out.append({"name": name, "file": job.path.name, "height": job.height, "width": job.width,
                     "frames": job.frames_written,
-                    "stats": [{k: np.asarray(v).tolist() for k, v in s.items()} for s in job.stats]})
+                    "stats_samples": job.stats_files})
     return out
 
 
@@ -305,3 +309,17 @@ def load_part(part_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]] | 
     with np.load(part_dir / PART_ARRAYS) as z:
         arrays = {k: z[k] for k in z.files}
     return record, arrays
+
+
+def build_part_safely(source: LogSource, sha: str, part_dir: Path, opts: IngestOptions) -> tuple[str, Any]:
+    """build_part that never raises: ("ok", record) or ("rejected", message). Runs in worker processes,
+    which import only this module (no lerobot, no torch), so they start in a fraction of a second."""
+    try:
+        return "ok", build_part(source, sha, part_dir, opts)
+    except FlowproError as exc:
+        shutil.rmtree(part_dir, ignore_errors=True)
+        return "rejected", str(exc)
+    except Exception as exc:  # malformed content that a decoder choked on: report, never crash
+        shutil.rmtree(part_dir, ignore_errors=True)
+        log.debug("unexpected error on %s:\n%s", source.name, traceback.format_exc())
+        return "rejected", str(LogError(f"unreadable content ({type(exc).__name__}: {exc})", path=source.name))

@@ -13,7 +13,6 @@ import json
 import logging
 import os
 import shutil
-import traceback
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
@@ -22,9 +21,9 @@ from typing import Any
 
 from flowpro_data import __version__
 from flowpro_data.console import get_logger, progress
-from flowpro_data.errors import DatasetError, FlowproError, LogError, UsageError
+from flowpro_data.errors import DatasetError, UsageError
 from flowpro_data.ingest.dataset_writer import DatasetAssembler, prepare_append_copy
-from flowpro_data.ingest.part import IngestOptions, build_part, load_part
+from flowpro_data.ingest.part import IngestOptions, build_part_safely, load_part
 from flowpro_data.ingest.source import LogSource, discover_logs
 from flowpro_data.recipe import H264_VIDEO, Recipe, VideoSettings, inferred_recipe, load_recipe
 
@@ -142,19 +141,6 @@ def _fingerprint(recipe: Recipe, video: VideoSettings, task: str | None) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _part_worker(source: LogSource, sha: str, part_dir: Path, opts: IngestOptions) -> tuple[str, Any]:
-    """Build one part; returns ("ok", record) or ("rejected", message). Runs in a worker process."""
-    try:
-        return "ok", build_part(source, sha, part_dir, opts)
-    except FlowproError as exc:
-        shutil.rmtree(part_dir, ignore_errors=True)
-        return "rejected", str(exc)
-    except Exception as exc:  # malformed content that a decoder choked on: report, never crash
-        shutil.rmtree(part_dir, ignore_errors=True)
-        log.debug("unexpected error on %s:\n%s", source.name, traceback.format_exc())
-        return "rejected", str(LogError(f"unreadable content ({type(exc).__name__}: {exc})", path=source.name))
-
-
 def run_ingest(cfg: IngestConfig) -> IngestReport:
     """Ingest ``cfg.inputs`` into ``cfg.out``; raises only FlowproError (usage, output conflicts)."""
     out = cfg.out
@@ -215,13 +201,13 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
             pending.append((i, source, sha, part_dir))
     if cfg.workers > 1 and len(pending) > 1:
         with ProcessPoolExecutor(max_workers=min(cfg.workers, len(pending)), mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(_part_worker, s, sha, d, opts): i for i, s, sha, d in pending}
+            futures = {pool.submit(build_part_safely, s, sha, d, opts): i for i, s, sha, d in pending}
             for fut in progress(futures, desc="ingesting logs", total=len(futures), unit="log"):
                 results[futures[fut]] = fut.result()
     else:
         for i, source, sha, part_dir in progress(pending, desc="ingesting logs", unit="log"):
             log.info("ingesting %s", source.name)
-            results[i] = _part_worker(source, sha, part_dir, opts)
+            results[i] = build_part_safely(source, sha, part_dir, opts)
 
     report = IngestReport(dataset=str(out), logs=reports)
     ok_parts = []

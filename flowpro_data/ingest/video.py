@@ -17,7 +17,6 @@ from pathlib import Path
 import av
 import cv2
 import numpy as np
-from lerobot.datasets.compute_stats import auto_downsample_height_width, get_feature_stats, sample_indices
 
 from flowpro_data.ingest.streams import decode_image_bgr
 from flowpro_data.recipe import VideoSettings
@@ -52,10 +51,17 @@ class VideoWriter:
         self._container.close()
 
 
-def image_stats(samples_rgb_chw: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-channel stats of sampled frames in [0, 1], shaped (3, 1, 1) exactly as lerobot stores them."""
-    stats = get_feature_stats(samples_rgb_chw, axis=(0, 2, 3), keepdims=True)
-    return {k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in stats.items()}
+def stats_sample_indices(n_frames: int) -> np.ndarray:
+    """Which frames of an episode feed its image stats: evenly spaced, about n^0.75 of them (>= 100, as
+    many as lerobot samples), so stats cost little even for long episodes."""
+    num = min(n_frames, max(100, min(int(n_frames**0.75), 10_000)))
+    return np.unique(np.round(np.linspace(0, n_frames - 1, num)).astype(np.int64))
+
+
+def downsample_for_stats(img_chw: np.ndarray, target_side: int = 150) -> np.ndarray:
+    """Stride-subsample a (C, H, W) frame so its longer side is about target_side (stats need no detail)."""
+    step = max(1, max(img_chw.shape[1:]) // target_side) if max(img_chw.shape[1:]) >= 2 * target_side else 1
+    return np.ascontiguousarray(img_chw[:, ::step, ::step])
 
 
 @dataclass
@@ -75,7 +81,7 @@ class CameraJob:
     frame_src: np.ndarray
     piece_bounds: list[tuple[int, int]]
     warnings: list[str] = field(default_factory=list)
-    stats: list[dict[str, np.ndarray]] = field(default_factory=list)
+    stats_files: list[str] = field(default_factory=list)
     frames_written: int = 0
     error: BaseException | None = None
 
@@ -89,8 +95,8 @@ class CameraEncoder(threading.Thread):
         self.queue: queue.Queue[object] = queue.Queue(maxsize=queue_size)
         self.needed = np.zeros(int(job.frame_src.max()) + 1 if len(job.frame_src) else 0, dtype=bool)
         self.needed[job.frame_src] = True
-        # lerobot samples ~100 frames per episode for image stats; we take the same frames as they pass
-        self._sample_at = {a + k for a, b in job.piece_bounds for k in sample_indices(b - a)}
+        # ~100 frames per episode feed its image stats; they are taken as they pass and saved per episode
+        self._sample_at = {a + int(k) for a, b in job.piece_bounds for k in stats_sample_indices(b - a)}
         self._piece_end = {b: p for p, (_, b) in enumerate(job.piece_bounds)}
         self._samples: list[np.ndarray] = []
 
@@ -129,10 +135,12 @@ class CameraEncoder(threading.Thread):
                     writer.write_bgr(img)
                     if k in self._sample_at:
                         rgb_chw = cv2.cvtColor(img, cv2.COLOR_BGR2RGB).transpose(2, 0, 1)
-                        self._samples.append(auto_downsample_height_width(rgb_chw).copy())
+                        self._samples.append(downsample_for_stats(rgb_chw))
                     k += 1
-                    if k in self._piece_end:  # an episode is complete: its stats, then free the samples
-                        job.stats.append(image_stats(np.stack(self._samples)))
+                    if k in self._piece_end:  # an episode is complete: save its samples, then free them
+                        name = f"{job.path.stem}.stats-{self._piece_end[k]:05d}.npy"
+                        np.save(job.path.parent / name, np.stack(self._samples))
+                        job.stats_files.append(name)
                         self._samples = []
             writer.close()
             job.frames_written = writer.frames

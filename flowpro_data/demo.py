@@ -1,0 +1,62 @@
+"""The end-to-end demo on the built-in simulator (``make demo``).
+
+Records policy rollouts with operator interventions and a few expert demonstrations, ingests both
+into LeRobot v3.0 datasets and prints the ingest summaries and where the datasets are. Later stages
+(pairs, training) join here as they are built.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from flowpro_data.console import setup_logging
+from flowpro_data.errors import FlowproError
+from flowpro_data.ingest.run import IngestConfig, run_ingest
+from flowpro_data.sim.cli import main as sim_main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m flowpro_data.demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("demo_out"), help="demo directory (replaced on each run)")
+    p.add_argument("--sessions", type=int, default=2, help="rollout sessions to record (default 2)")
+    p.add_argument("--episodes", type=int, default=3, help="episodes per session (default 3)")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging()
+    out: Path = args.out
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    common = ["--episodes", str(args.episodes), "--seed", str(args.seed), "-q"]
+    print(f"[1/3] simulating {args.sessions} rollout session(s) and 1 expert session -> {out / 'logs'}")
+    if sim_main(["--out", str(out / "logs" / "rollouts"), "--sessions", str(args.sessions), *common]) != 0:
+        return 2
+    if sim_main(["--out", str(out / "logs" / "expert"), "--mode", "expert", "--sessions", "1", *common]) != 0:
+        return 2
+    reports = {}
+    try:
+        for step, (name, logs) in enumerate([("rollouts", "rollouts"), ("sft", "expert")], start=2):
+            print(f"[{step}/3] ingesting {logs} logs -> {out / 'datasets' / name}")
+            reports[name] = run_ingest(IngestConfig(inputs=(str(out / "logs" / logs),), out=out / "datasets" / name,
+                                                    recipe="sim_bimanual", workers=2,
+                                                    report=out / "datasets" / f"{name}.ingest-report.json"))
+    except FlowproError as exc:
+        print(f"demo: error: {exc}", file=sys.stderr)
+        return 2
+    for name, report in reports.items():
+        print(f"\n== {name} ==\n{report.summary()}")
+    print(f"\ndone in {time.perf_counter() - t0:.0f} s. Datasets (LeRobot v3.0): {out / 'datasets'}/rollouts, "
+          f"{out / 'datasets'}/sft\nload one with: LeRobotDataset('flowpro/rollouts', root='{out}/datasets/rollouts')")
+    return max(r.exit_code for r in reports.values())
+
+
+if __name__ == "__main__":
+    sys.exit(main())
