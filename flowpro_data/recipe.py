@@ -45,6 +45,9 @@ class VideoSettings:
         return options
 
 
+VIDEO_CODECS = ("libsvtav1", "h264")
+"""Codecs flowpro-ingest offers: lerobot's default AV1, or the faster H.264."""
+
 H264_VIDEO = VideoSettings(codec="h264", crf=23, preset="veryfast", gop=2)
 """The faster option: H.264 (libx264, veryfast). Decodes everywhere; files about 1.5-2x larger."""
 

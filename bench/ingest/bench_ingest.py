@@ -118,7 +118,8 @@ def main() -> int:
         "flowpro_av1_vs_add_frame": round(res["flowpro_av1"]["fps"] / res["add_frame"]["fps"], 2),
         "flowpro_h264_vs_add_frame": round(res["flowpro_h264"]["fps"] / res["add_frame"]["fps"], 2),
         "workers_2_vs_1": round(res["workers_2"]["fps"] / res["workers_1"]["fps"], 2),
-        "peak_rss_long_vs_short_h264": round(res["flowpro_h264_long"]["peak_rss_mb"] / res["flowpro_h264"]["peak_rss_mb"], 2),
+        "peak_rss_long_vs_short_h264": round(
+            res["flowpro_h264_long"]["peak_rss_mb"] / res["flowpro_h264"]["peak_rss_mb"], 2),
     }
     args.out.write_text(json.dumps(res, indent=1))
     print(json.dumps(res["ratios"], indent=1))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from flowpro_data.console import setup_logging
 from flowpro_data.errors import FlowproError
-from flowpro_data.ingest.run import CODECS, IngestConfig, run_ingest
+from flowpro_data.recipe import VIDEO_CODECS
 
 DESCRIPTION = """\
 Convert intervention-and-rollback logs (flowpro-log/1 MCAP: ROS 2 CDR or JSON channels) into a LeRobot
@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--append", action="store_true", help="add the logs to an existing dataset")
     mode.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     p.add_argument("--force", action="store_true", help="ingest logs even if their content is already in the dataset")
-    p.add_argument("--codec", choices=CODECS, help="video codec (default: the recipe's, lerobot's AV1 default); "
+    p.add_argument("--codec", choices=VIDEO_CODECS, help="video codec (default: the recipe's, lerobot's AV1 default); "
                    "h264 is much faster to encode")
     p.add_argument("--report", type=Path, metavar="FILE", help="write the JSON ingest report here "
                    "(default: DATASET.ingest-report.json beside the dataset)")
@@ -58,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(args.verbose, args.quiet)
+    from flowpro_data.ingest.run import IngestConfig, run_ingest  # heavy imports only once arguments parse
     report_path = args.report or args.out.parent / f"{args.out.name}.ingest-report.json"
     try:
         cfg = IngestConfig(inputs=tuple(args.inputs), out=args.out, recipe=args.recipe, task=args.task,

@@ -22,14 +22,13 @@ from typing import Any
 from flowpro_data import __version__
 from flowpro_data.console import get_logger, progress
 from flowpro_data.errors import DatasetError, UsageError
-from flowpro_data.ingest.dataset_writer import DatasetAssembler, prepare_append_copy
 from flowpro_data.ingest.part import IngestOptions, build_part_safely, load_part
 from flowpro_data.ingest.source import LogSource, discover_logs
-from flowpro_data.recipe import H264_VIDEO, Recipe, VideoSettings, inferred_recipe, load_recipe
+from flowpro_data.recipe import H264_VIDEO, VIDEO_CODECS, Recipe, VideoSettings, inferred_recipe, load_recipe
 
 log = get_logger("ingest")
 
-CODECS = ("libsvtav1", "h264")
+CODECS = VIDEO_CODECS
 
 
 @dataclass(frozen=True)
@@ -235,6 +234,9 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
 
 def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path]], reports: list[LogReport],
               report: IngestReport, recipe: Recipe, video: VideoSettings, append: bool, cfg: IngestConfig) -> None:
+    # lerobot (and torch) load here, not at import: spawned workers re-import the CLI module
+    from flowpro_data.ingest.dataset_writer import DatasetAssembler, prepare_append_copy
+
     build = stage / "dataset"
     shutil.rmtree(build, ignore_errors=True)
     (stage / "READY").unlink(missing_ok=True)
