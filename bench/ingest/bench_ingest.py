@@ -30,7 +30,7 @@ from measure import run_measured
 from flowpro_data.recipe import VideoSettings, inferred_recipe
 from flowpro_data.sim.session import SimConfig, record_session
 
-EPISODE_S = 9.5  # mean simulated length of a rollout episode, for sizing the logs
+EPISODE_S = 5.0  # mean simulated length of a rollout episode (measured: 6 episodes, 29.9 s), for sizing logs
 
 
 def make_log(path: Path, seconds: float, seed: int) -> dict:

@@ -154,6 +154,11 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
         video = H264_VIDEO
     elif cfg.codec == "libsvtav1":
         video = replace(VideoSettings(), crf=video.crf if video.codec == "libsvtav1" else 30)
+    if append:
+        info = json.loads((out / "meta" / "info.json").read_text()) if (out / "meta" / "info.json").exists() else {}
+        if info and int(info.get("fps", recipe.fps)) != recipe.fps:
+            raise DatasetError(f"{out} has {info['fps']} fps but the recipe {recipe.name} resamples to "
+                               f"{recipe.fps} fps; append with the recipe the dataset was built with")
     opts = IngestOptions(recipe=recipe, video=video, task=cfg.task)
     sources = discover_logs(list(cfg.inputs))
     stage.mkdir(parents=True, exist_ok=True)

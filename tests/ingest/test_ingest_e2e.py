@@ -253,3 +253,13 @@ def test_state_and_action_assembled_from_several_topics(tmp_path: Path) -> None:
     assert s == [-32.0, 32.0, 64.0, 96.0]
     assert ds[4]["action"].tolist() == [0.5, 0.25, 1.5, 1.25]
     assert ds[0]["task"] == "fold the towel"
+
+
+def test_append_with_another_frame_rate_is_refused(logs: Path, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ds"
+    assert ingest_main([str(logs / "a.mcap"), "--out", str(out), "-q"]) == 0
+    recipe = tmp_path / "r.toml"
+    recipe.write_text('name = "r50"\n[dataset]\nfps = 50\n')
+    assert ingest_main([str(logs / "b.mcap"), "--out", str(out), "--append", "--recipe", str(recipe), "-q"]) == 2
+    assert "has 30 fps but the recipe r50 resamples to 50 fps" in capsys.readouterr().err

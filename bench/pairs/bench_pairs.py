@@ -1,0 +1,112 @@
+"""Benchmark pair building: vectorised alignment against a straightforward double loop, and the whole
+flowpro-build-pairs on a simulated dataset with at least 100 interventions (ingest excluded).
+
+    .venv/bin/python bench/pairs/bench_pairs.py            # about 5 minutes on 2 cores (most of it simulating)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+
+from flowpro_data.ingest.run import IngestConfig, run_ingest
+from flowpro_data.pairs.align import ArmPoses, nearest_on
+from flowpro_data.pairs.build import BuildConfig, build_pairs
+from flowpro_data.pairs.dataset import read_frames
+from flowpro_data.pairs.robot import RobotKinematics
+from flowpro_data.recipe import load_recipe
+from flowpro_data.sim.session import SimConfig, record_session
+
+RECIPE = load_recipe("sim_bimanual")
+
+
+def loop_nearest(a: ArmPoses, b: ArmPoses, rows: int) -> float:
+    """The straightforward version: a Python double loop over states, numpy per pair. Seconds per row of a."""
+    w = RECIPE.alignment
+    t0 = time.perf_counter()
+    for i in range(rows):
+        best, best_j = np.inf, -1
+        for j in range(len(b)):
+            d = 0.0
+            for arm in range(a.p_world_ee.shape[1]):
+                d += w.w_p * float(np.linalg.norm(a.p_world_ee[i, arm] - b.p_world_ee[j, arm]))
+                rel = a.R_world_ee[i, arm].T @ b.R_world_ee[j, arm]
+                d += w.w_q * float(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1)))
+                d += w.w_g * abs(float(a.g[i, arm] - b.g[j, arm]))
+            if d < best:
+                best, best_j = d, j
+    return (time.perf_counter() - t0) / rows
+
+
+def trajectories(n: int, work: Path) -> tuple[ArmPoses, ArmPoses]:
+    """Two n-state trajectories of real bimanual SO-101 poses (FK of simulated joint states)."""
+    log = work / "align.mcap"
+    if not log.exists():
+        record_session(log, SimConfig(seed=3, episodes=12, cameras=()))
+    ds = work / "align_ds"
+    if not ds.exists():
+        run_ingest(IngestConfig(inputs=(str(log),), out=ds))
+    frames = read_frames(ds, require_interventions=False)
+    robot = RobotKinematics.from_recipe(RECIPE, frames.state_names, str(ds))
+    q = frames.state
+    reps = int(np.ceil(2 * n / len(q)))
+    q = np.concatenate([q] * reps)[: 2 * n]
+    q = q + np.random.default_rng(0).normal(0, 0.01, q.shape)
+    return robot.poses(q[:n]), robot.poses(q[n:])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--states", type=int, default=5000)
+    ap.add_argument("--loop-rows", type=int, default=40, help="rows of the double loop actually timed")
+    ap.add_argument("--interventions", type=int, default=100)
+    ap.add_argument("--work", type=Path, default=Path("bench/_work/pairs"))
+    ap.add_argument("--out", type=Path, default=Path("bench/pairs/results.json"))
+    args = ap.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    res: dict = {"command": " ".join(["bench/pairs/bench_pairs.py", *sys.argv[1:]]),
+                 "machine": f"{platform.machine()}, {psutil.cpu_count()} cores", "date": time.strftime("%Y-%m-%d")}
+    a, b = trajectories(args.states, args.work)
+    t0 = time.perf_counter()
+    idx, _ = nearest_on(a, b, RECIPE.alignment)
+    vec_s = time.perf_counter() - t0
+    per_row = loop_nearest(a, b, args.loop_rows)
+    loop_s = per_row * args.states
+    res["alignment"] = {"states": args.states, "vectorised_s": round(vec_s, 3), "double_loop_s_extrapolated":
+                        round(loop_s, 1), "double_loop_rows_timed": args.loop_rows,
+                        "speedup": round(loop_s / vec_s, 1)}
+    print("alignment", res["alignment"], flush=True)
+
+    ds = args.work / f"ds_{args.interventions}"
+    if not ds.exists():
+        logs, total, seed = [], 0, 100
+        while total < args.interventions:
+            log = args.work / f"rollout-{seed}.mcap"
+            summary = record_session(log, SimConfig(seed=seed, episodes=20, cameras=()))
+            total += summary.interventions
+            logs.append(str(log))
+            seed += 1
+        run_ingest(IngestConfig(inputs=tuple(logs), out=ds, workers=2))
+    n_iv = len(__import__("pyarrow.parquet", fromlist=["x"]).read_table(ds / "meta" / "interventions.parquet"))
+    t0 = time.perf_counter()
+    summary = build_pairs(BuildConfig(dataset=ds, round=1, recipe=RECIPE, overwrite=True))
+    build_s = time.perf_counter() - t0
+    n = sum(summary.tuples.values())
+    res["build"] = {"interventions": n_iv, "tuples": n, "by_kind": {f"{k}/{s}": v for (k, s), v in
+                                                                   summary.tuples.items()},
+                    "gate_failures": dict(summary.failures), "seconds": round(build_s, 2),
+                    "tuples_per_s": round(n / build_s, 1)}
+    print("build", res["build"], flush=True)
+    args.out.write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

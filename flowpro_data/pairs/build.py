@@ -1,0 +1,211 @@
+"""Build the pairs table of one round (contract 3) from an ingested dataset and, optionally, SFT data.
+
+For every intervention: states on tau_l (every ``stride`` frames) become preference tuples (chosen =
+synthetic chunk to the correction, rejected = what the policy executed); states on tau_w become
+identical tuples; every ``stride``-th frame of the SFT dataset becomes an identical tuple. Chunks that
+fail a quality gate are not written, and each is counted under its reason; none is dropped silently.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from flowpro_data import __version__
+from flowpro_data.console import progress
+from flowpro_data.errors import DatasetError, UsageError
+from flowpro_data.pairs.align import nearest_on
+from flowpro_data.pairs.chunks import ChunkGates, held_slice, synthetic_chunk
+from flowpro_data.pairs.dataset import Frames, read_frames, read_interventions
+from flowpro_data.pairs.interpolate import BridgeRule
+from flowpro_data.pairs.robot import RobotKinematics
+from flowpro_data.recipe import Recipe
+from flowpro_data.resources import load_schema
+
+
+def pairs_path(root: Path, round_k: int) -> Path:
+    return root / "pairs" / f"round-{round_k:03d}.parquet"
+
+
+def pairs_schema(horizon: int, action_dim: int) -> pa.Schema:
+    chunk = pa.list_(pa.list_(pa.float32(), action_dim), horizon)
+    return pa.schema([
+        ("episode_index", pa.int64()), ("frame_index", pa.int64()), ("chosen", chunk), ("rejected", chunk),
+        ("kind", pa.string()), ("source", pa.string()), ("round", pa.int64()), ("intervention_index", pa.int64()),
+        ("align_distance", pa.float32()), ("transition_frame_index", pa.int64()),
+    ])
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Arguments of flowpro-build-pairs."""
+
+    dataset: Path
+    round: int
+    recipe: Recipe
+    sft: Path | None = None
+    stride: int = 1
+    horizon: int | None = None
+    overwrite: bool = False
+    rule: BridgeRule = field(default_factory=BridgeRule)
+    gates: ChunkGates = field(default_factory=ChunkGates)
+
+    def __post_init__(self) -> None:
+        if self.round < 1:
+            raise UsageError(f"--round must be >= 1 (round 0 is the SFT model), got {self.round}")
+        if self.stride < 1:
+            raise UsageError(f"--stride must be >= 1, got {self.stride}")
+        if self.horizon is not None and self.horizon < 1:
+            raise UsageError(f"--horizon must be >= 1, got {self.horizon}")
+
+
+@dataclass
+class BuildSummary:
+    path: Path
+    tuples: Counter = field(default_factory=Counter)
+    failures: Counter = field(default_factory=Counter)
+    distances: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def text(self) -> str:
+        total = sum(self.tuples.values())
+        lines = [f"flowpro-build-pairs: {total} tuples -> {self.path} ({self.seconds:.1f} s, "
+                 f"{total / max(self.seconds, 1e-9):.0f} tuples/s)"]
+        for (kind, source), n in sorted(self.tuples.items()):
+            lines.append(f"  {kind:10s} {source:10s} {n}")
+        if self.failures:
+            lines.append("  synthetic chunks rejected by quality gates: "
+                         + ", ".join(f"{r} {n}" for r, n in sorted(self.failures.items())))
+        else:
+            lines.append("  synthetic chunks rejected by quality gates: none")
+        if self.distances:
+            d = np.asarray(self.distances)
+            lines.append(f"  align distance of rollback states: mean {d.mean():.3f}, median {np.median(d):.3f}, "
+                         f"max {d.max():.3f}")
+        return "\n".join(lines)
+
+
+class _Rows:
+    def __init__(self) -> None:
+        self.cols: dict[str, list[Any]] = {k: [] for k in ("episode_index", "frame_index", "chosen", "rejected",
+                                                           "kind", "source", "round", "intervention_index",
+                                                           "align_distance", "transition_frame_index")}
+
+    def add(self, **values: Any) -> None:
+        for k, v in values.items():
+            self.cols[k].append(v)
+
+
+def build_pairs(cfg: BuildConfig) -> BuildSummary:
+    """Write pairs/round-KKK.parquet under the dataset root (atomically) and return the summary."""
+    t0 = time.perf_counter()
+    out = pairs_path(cfg.dataset, cfg.round)
+    if out.exists() and not cfg.overwrite:
+        raise DatasetError(f"{out} exists; pass --overwrite to rebuild round {cfg.round}")
+    frames = read_frames(cfg.dataset, require_interventions=True)
+    interventions = read_interventions(cfg.dataset).to_pylist()
+    robot = RobotKinematics.from_recipe(cfg.recipe, frames.state_names, str(cfg.dataset))
+    if frames.action_names != frames.state_names:
+        raise DatasetError(f"{cfg.dataset}: action names {frames.action_names} differ from state names "
+                           f"{frames.state_names}; synthetic chunks need joint-position actions")
+    H = cfg.horizon or cfg.recipe.chunk_horizon
+    fps = frames.fps
+    summary = BuildSummary(out)
+    rows = _Rows()
+    for iv in progress(interventions, desc="interventions", unit="iv"):
+        _intervention_tuples(iv, frames, robot, cfg, H, fps, rows, summary)
+    sft_root = None
+    if cfg.sft is not None:
+        sft = read_frames(cfg.sft, require_interventions=False)
+        if sft.action_names != frames.action_names:
+            raise DatasetError(f"SFT dataset {cfg.sft} has actions {sft.action_names}; {cfg.dataset} has "
+                               f"{frames.action_names}")
+        sft_root = str(cfg.sft.resolve())
+        for ep, start in sft.episode_start.items():
+            n = sft.episode_length[ep]
+            for f in range(0, n, cfg.stride):
+                chunk = held_slice(sft.action, start + f, start + n - 1, H)
+                rows.add(episode_index=ep, frame_index=f, chosen=chunk, rejected=chunk, kind="identical",
+                         source="sft", round=cfg.round, intervention_index=-1, align_distance=None,
+                         transition_frame_index=-1)
+                summary.tuples[("identical", "sft")] += 1
+    _write(out, rows, H, len(frames.action_names), cfg, fps, sft_root, frames.action_names)
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def _intervention_tuples(iv: dict[str, Any], frames: Frames, robot: RobotKinematics, cfg: BuildConfig, H: int,
+                         fps: int, rows: _Rows, summary: BuildSummary) -> None:
+    neg = frames.rows(iv["negative_episode_index"], iv["negative_first_frame"], iv["negative_last_frame"])
+    cor = frames.rows(iv["correction_episode_index"], iv["correction_first_frame"], iv["correction_last_frame"])
+    q_l, q_w = frames.state[neg], frames.state[cor]
+    a_l, a_w = frames.action[neg], frames.action[cor]
+    poses_l, poses_w = robot.poses(q_l), robot.poses(q_w)
+    picks = np.arange(0, len(neg), cfg.stride)
+    nearest, dist = nearest_on(poses_l.at(picks), poses_w, cfg.recipe.alignment)
+    ivx = int(iv["intervention_index"])
+    for m, m_prime, d in zip(picks, nearest, dist, strict=True):
+        chosen = synthetic_chunk(robot, q_l, poses_l, int(m), poses_w, a_w, int(m_prime), H, fps, cfg.rule,
+                                 cfg.gates)
+        if chosen.reason is not None:
+            summary.failures[chosen.reason] += 1
+            continue
+        rows.add(episode_index=iv["negative_episode_index"], frame_index=int(frames.frame_index[neg[m]]),
+                 chosen=chosen.actions, rejected=held_slice(a_l, int(m), len(a_l) - 1, H), kind="preference",
+                 source="rollback", round=cfg.round, intervention_index=ivx, align_distance=float(d),
+                 transition_frame_index=int(frames.frame_index[cor[chosen.transition_frame]]))
+        summary.tuples[("preference", "rollback")] += 1
+        summary.distances.append(float(d))
+    for m in range(0, len(cor), cfg.stride):
+        chunk = held_slice(a_w, m, len(a_w) - 1, H)
+        rows.add(episode_index=iv["correction_episode_index"], frame_index=int(frames.frame_index[cor[m]]),
+                 chosen=chunk, rejected=chunk, kind="identical", source="correction", round=cfg.round,
+                 intervention_index=ivx, align_distance=0.0, transition_frame_index=-1)
+        summary.tuples[("identical", "correction")] += 1
+
+
+def _chunk_array(chunks: list[np.ndarray], H: int, A: int) -> pa.Array:
+    flat = pa.array(np.asarray(chunks, dtype=np.float32).reshape(-1))
+    return pa.FixedSizeListArray.from_arrays(pa.FixedSizeListArray.from_arrays(flat, A), H)
+
+
+def _write(out: Path, rows: _Rows, H: int, A: int, cfg: BuildConfig, fps: int, sft_root: str | None,
+           action_names: list[str]) -> None:
+    schema = pairs_schema(H, A)
+    c = rows.cols
+    arrays = [
+        pa.array(c["episode_index"], pa.int64()), pa.array(c["frame_index"], pa.int64()),
+        _chunk_array(c["chosen"], H, A) if c["chosen"] else pa.array([], schema.field("chosen").type),
+        _chunk_array(c["rejected"], H, A) if c["rejected"] else pa.array([], schema.field("rejected").type),
+        pa.array(c["kind"], pa.string()), pa.array(c["source"], pa.string()), pa.array(c["round"], pa.int64()),
+        pa.array(c["intervention_index"], pa.int64()), pa.array(c["align_distance"], pa.float32()),
+        pa.array(c["transition_frame_index"], pa.int64()),
+    ]
+    meta = {"flowpro.horizon": str(H), "flowpro.fps": str(fps), "flowpro.recipe": cfg.recipe.name,
+            "flowpro.version": __version__, "flowpro.dataset_root": str(cfg.dataset.resolve()),
+            "flowpro.sft_root": sft_root or "", "flowpro.round": str(cfg.round),
+            "flowpro.action_names": json.dumps(action_names), "flowpro.stride": str(cfg.stride)}
+    table = pa.Table.from_arrays(arrays, schema=schema.with_metadata(meta))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, out)
+
+
+def validate_rows(table: pa.Table, n: int = 20) -> list[str]:
+    """Problems of the first n rows against schemas/pairs.schema.json (empty when they conform)."""
+    validator = jsonschema.Draft202012Validator(load_schema("pairs.schema.json"))
+    problems = []
+    for i, row in enumerate(table.slice(0, n).to_pylist()):
+        problems += [f"row {i}: {e.message}" for e in validator.iter_errors(row)]
+    return problems

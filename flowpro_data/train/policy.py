@@ -1,0 +1,132 @@
+"""A compact flow-matching action head and the one interface the losses use.
+
+The policy is a velocity field v(a_t, t | s) over action chunks (H, A), conditioned on the robot state
+(camera features are a later option). Inputs and actions are normalised with the dataset's stats;
+sampling integrates a_{t+dt} = a_t + dt * v from a_0 = eps ~ N(0, I) to t = 1 with forward Euler.
+
+The losses and the trainer only talk to ``FlowLossModel``:
+
+- ``encode(state) -> cond``: the observation encoder, run once per tuple and shared by the chosen and the
+  rejected chunk and by all K noise draws;
+- ``chunk_losses(cond, chunk, t, eps) -> (B, K)``: per-sample flow-matching losses of normalised chunks
+  (B, H, A) at times t (B, K) with noise eps (B, K, H, A).
+
+lerobot's flow-matching policies can implement it without touching the losses or the trainer: SmolVLA's
+and pi0's ``forward(batch, noise=..., time=...)`` already accept the noise and the time and return the
+per-element MSE against ``noise - actions`` (their sign convention: time 1 is noise). An adapter's
+``encode`` returns the prepared batch (images, language tokens, state) with the prefix KV cache computed
+once; ``chunk_losses`` repeats it K times, calls the model's action expert with ``time = 1 - t`` and
+``noise = eps`` and means the per-element losses over the chunk, which is exactly l(s, a) here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Protocol
+
+import torch
+from torch import Tensor, nn
+
+from flowpro_data.train.losses import flow_matching_loss
+
+
+class FlowLossModel(Protocol):
+    """What the losses and the trainer need from a flow-matching policy (see module docstring)."""
+
+    def encode(self, state: Tensor) -> Tensor: ...
+
+    def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor) -> Tensor: ...
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Shape and size of the compact head (stored next to every checkpoint as JSON)."""
+
+    state_dim: int
+    action_dim: int
+    horizon: int
+    hidden: int = 256
+    depth: int = 3
+    time_features: int = 32
+    euler_steps: int = 10
+    n_execute: int = 10
+    """Receding horizon: how many steps of each sampled chunk are executed before sampling again."""
+
+    def __post_init__(self) -> None:
+        problems = [f"{k} must be >= 1, got {v}" for k, v in asdict(self).items() if int(v) < 1]
+        if self.n_execute > self.horizon:
+            problems.append(f"n_execute ({self.n_execute}) cannot exceed horizon ({self.horizon})")
+        if self.time_features % 2:
+            problems.append(f"time_features must be even, got {self.time_features}")
+        if problems:
+            raise ValueError("PolicyConfig: " + "; ".join(problems))
+
+
+def time_embedding(t: Tensor, n_features: int) -> Tensor:
+    """Sinusoidal features of t in [0, 1]: (..., n_features)."""
+    freqs = torch.exp(torch.linspace(0.0, math.log(1000.0), n_features // 2, device=t.device, dtype=t.dtype))
+    angles = t[..., None] * freqs * math.pi
+    return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
+
+
+class FlowPolicy(nn.Module):
+    """MLP velocity field over flattened chunks; implements FlowLossModel."""
+
+    def __init__(self, cfg: PolicyConfig, state_mean: Tensor | None = None, state_std: Tensor | None = None,
+                 action_mean: Tensor | None = None, action_std: Tensor | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        S, A = cfg.state_dim, cfg.action_dim
+        self.register_buffer("state_mean", torch.zeros(S) if state_mean is None else state_mean.float())
+        self.register_buffer("state_std", torch.ones(S) if state_std is None else state_std.float().clamp_min(1e-3))
+        self.register_buffer("action_mean", torch.zeros(A) if action_mean is None else action_mean.float())
+        self.register_buffer("action_std", torch.ones(A) if action_std is None else action_std.float().clamp_min(1e-3))
+        self.encoder = nn.Sequential(nn.Linear(S, cfg.hidden), nn.SiLU(), nn.Linear(cfg.hidden, cfg.hidden))
+        layers: list[nn.Module] = [nn.Linear(cfg.horizon * A + cfg.time_features + cfg.hidden, cfg.hidden), nn.SiLU()]
+        for _ in range(cfg.depth - 1):
+            layers += [nn.Linear(cfg.hidden, cfg.hidden), nn.SiLU()]
+        layers.append(nn.Linear(cfg.hidden, cfg.horizon * A))
+        self.velocity_net = nn.Sequential(*layers)
+
+    # ---------------------------------------------------------------------------------- normalisation
+    def normalize_state(self, state: Tensor) -> Tensor:
+        return (state - self.state_mean) / self.state_std
+
+    def normalize_actions(self, chunk: Tensor) -> Tensor:
+        return (chunk - self.action_mean) / self.action_std
+
+    def unnormalize_actions(self, chunk: Tensor) -> Tensor:
+        return chunk * self.action_std + self.action_mean
+
+    # ---------------------------------------------------------------------------------- FlowLossModel
+    def encode(self, state: Tensor) -> Tensor:
+        """Observation features (B, hidden) from raw states (B, S)."""
+        return self.encoder(self.normalize_state(state))
+
+    def velocity(self, cond: Tensor, a_t: Tensor, t: Tensor) -> Tensor:
+        """v(a_t, t | s) for normalised a_t (N, H, A), t (N,), cond (N, hidden): (N, H, A)."""
+        x = torch.cat([a_t.flatten(1), time_embedding(t, self.cfg.time_features), cond], dim=-1)
+        return self.velocity_net(x).view_as(a_t)
+
+    def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor) -> Tensor:
+        """Per-sample FM losses (B, K) of normalised chunks (B, H, A) for draws t (B, K), eps (B, K, H, A)."""
+        B, K = t.shape
+        a = chunk[:, None].expand(B, K, *chunk.shape[1:])
+        a_t = (1 - t)[..., None, None] * eps + t[..., None, None] * a
+        v = self.velocity(cond.repeat_interleave(K, dim=0), a_t.reshape(B * K, *chunk.shape[1:]), t.reshape(B * K))
+        return flow_matching_loss(v.view(B, K, *chunk.shape[1:]), a, eps)
+
+    # ---------------------------------------------------------------------------------- sampling
+    @torch.no_grad()
+    def sample(self, state: Tensor, noise: Tensor | None = None, steps: int | None = None) -> Tensor:
+        """Action chunks (B, H, A) in dataset units by forward Euler from t = 0 (noise) to t = 1."""
+        steps = steps or self.cfg.euler_steps
+        cond = self.encode(state)
+        B = state.shape[0]
+        a = noise if noise is not None else torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=state.device)
+        dt = 1.0 / steps
+        for k in range(steps):
+            t = torch.full((B,), k * dt, device=state.device)
+            a = a + dt * self.velocity(cond, a, t)
+        return self.unnormalize_actions(a)

@@ -1,0 +1,149 @@
+"""flowpro-build-pairs on a simulated, ingested dataset: contract 3, tuple semantics, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from flowpro_data.errors import DatasetError
+from flowpro_data.ingest.run import IngestConfig, run_ingest
+from flowpro_data.pairs.build import BuildConfig, build_pairs, pairs_path, validate_rows
+from flowpro_data.pairs.cli import main as pairs_main
+from flowpro_data.pairs.dataset import read_frames
+from flowpro_data.pairs.robot import RobotKinematics
+from flowpro_data.recipe import load_recipe
+from flowpro_data.sim.session import SimConfig, record_session
+
+RECIPE = load_recipe("sim_bimanual")
+H = RECIPE.chunk_horizon
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    d = tmp_path_factory.mktemp("pairs")
+    record_session(d / "rollout.mcap", SimConfig(seed=4, episodes=3, cameras=()))
+    record_session(d / "expert.mcap", SimConfig(seed=5, episodes=1, mode="expert", cameras=()))
+    for name in ("rollout", "expert"):
+        report = run_ingest(IngestConfig(inputs=(str(d / f"{name}.mcap"),), out=d / name))
+        assert report.exit_code == 0
+    return d / "rollout", d / "expert"
+
+
+@pytest.fixture(scope="module")
+def built(datasets: tuple[Path, Path]) -> tuple[Path, object]:
+    rollout, expert = datasets
+    summary = build_pairs(BuildConfig(dataset=rollout, round=1, recipe=RECIPE, sft=expert, stride=2))
+    return pairs_path(rollout, 1), summary
+
+
+def test_table_follows_contract_3(built: tuple[Path, object], datasets: tuple[Path, Path]) -> None:
+    path, _ = built
+    table = pq.read_table(path)
+    assert table.schema.names == ["episode_index", "frame_index", "chosen", "rejected", "kind", "source", "round",
+                                  "intervention_index", "align_distance", "transition_frame_index"]
+    assert validate_rows(table, n=table.num_rows) == []
+    meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}
+    assert meta["flowpro.horizon"] == str(H) and meta["flowpro.fps"] == "30"
+    assert meta["flowpro.recipe"] == "sim_bimanual" and meta["flowpro.version"]
+    assert meta["flowpro.sft_root"] == str(datasets[1].resolve())
+    assert len(json.loads(meta["flowpro.action_names"])) == 12
+    chosen = np.asarray(table["chosen"].to_pylist()[0])
+    assert chosen.shape == (H, 12)
+
+
+def test_tuple_counts_and_semantics(built: tuple[Path, object], datasets: tuple[Path, Path]) -> None:
+    path, summary = built
+    rollout, expert = datasets
+    rows = pq.read_table(path).to_pandas()
+    frames = read_frames(rollout, require_interventions=True)
+    iv = pq.read_table(rollout / "meta" / "interventions.parquet").to_pandas()
+    assert len(iv) >= 1
+    n_neg = sum(len(range(0, r.negative_last_frame - r.negative_first_frame + 1, 2)) for r in iv.itertuples())
+    n_cor = sum(len(range(0, r.correction_last_frame - r.correction_first_frame + 1, 2)) for r in iv.itertuples())
+    pref = rows[rows.kind == "preference"]
+    assert len(pref) + sum(summary.failures.values()) == n_neg
+    assert len(pref) > 0.8 * n_neg  # the gates reject a few at most in the simulator
+    assert (rows.source == "correction").sum() == n_cor
+    sft = read_frames(expert, require_interventions=False)
+    assert (rows.source == "sft").sum() == sum(len(range(0, n, 2)) for n in sft.episode_length.values())
+    ident = rows[rows.kind == "identical"]
+    assert all(np.array_equal(np.stack(c), np.stack(r)) for c, r in zip(ident.chosen, ident.rejected, strict=True))
+    assert rows[rows.source == "sft"].align_distance.isna().all()
+    assert (rows[rows.source == "sft"].intervention_index == -1).all()
+    # rejected = the policy's recorded actions from M on, held at the intervention
+    r = pref.iloc[0]
+    i = iv[iv.intervention_index == r.intervention_index].iloc[0]
+    start = frames.episode_start[int(r.episode_index)]
+    m = start + int(r.frame_index)
+    end = start + int(i.negative_last_frame)
+    expected = frames.action[np.minimum(np.arange(m, m + H), end)]
+    np.testing.assert_allclose(np.stack(r.rejected), expected, atol=1e-6)
+    assert (pref.align_distance >= 0).all()
+    assert pref.transition_frame_index.between(iv.correction_first_frame.min(), iv.correction_last_frame.max()).all()
+
+
+def test_chosen_chunk_starts_at_M_and_reaches_J(built: tuple[Path, object], datasets: tuple[Path, Path]) -> None:
+    path, _ = built
+    rollout, _ = datasets
+    rows = pq.read_table(path).to_pandas()
+    frames = read_frames(rollout, require_interventions=True)
+    robot = RobotKinematics.from_recipe(RECIPE, frames.state_names, "test")
+    iv = pq.read_table(rollout / "meta" / "interventions.parquet").to_pandas().set_index("intervention_index")
+    for r in rows[rows.kind == "preference"].head(10).itertuples():
+        chosen = np.stack(r.chosen).astype(np.float64)
+        state_m = frames.state[frames.episode_start[r.episode_index] + r.frame_index]
+        p_chunk = robot.poses(chosen).p_world_ee
+        p_m = robot.poses(state_m[None]).p_world_ee[0]
+        assert np.linalg.norm(p_chunk[0] - p_m, axis=-1).max() < 0.05  # first step is next to M
+        j_row = frames.episode_start[int(iv.loc[r.intervention_index].correction_episode_index)] + \
+            r.transition_frame_index
+        p_j = robot.poses(frames.state[j_row][None]).p_world_ee[0]
+        dist_to_j = np.linalg.norm(p_chunk - p_j, axis=-1).max(axis=-1)
+        assert dist_to_j.min() < 0.006  # the bridge reaches J (IK tolerance)
+
+
+def test_cli_summary_and_existing_round(datasets: tuple[Path, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    rollout, _ = datasets
+    assert pairs_main([str(rollout), "--round", "2", "--stride", "4"]) == 0
+    out = capsys.readouterr().out
+    assert "tuples ->" in out and "preference rollback" in out and "quality gates" in out
+    assert pairs_main([str(rollout), "--round", "2"]) == 2
+    assert "round-002.parquet exists; pass --overwrite to rebuild round 2" in capsys.readouterr().err
+    assert pairs_main([str(rollout), "--round", "2", "--stride", "4", "--overwrite", "-q"]) == 0
+
+
+def test_dataset_without_interventions_is_refused(datasets: tuple[Path, Path]) -> None:
+    _, expert = datasets
+    with pytest.raises(DatasetError, match=r"has no interventions .*plain demonstrations go in with --sft"):
+        build_pairs(BuildConfig(dataset=expert, round=1, recipe=RECIPE))
+
+
+def test_dataset_not_ingested_by_flowpro_names_missing_columns(tmp_path: Path) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    names = list(RECIPE.joint_names or ())
+    feats = {k: {"dtype": "float32", "shape": (12,), "names": names} for k in ("observation.state", "action")}
+    ds = LeRobotDataset.create("x/plain", fps=30, features=feats, root=tmp_path / "plain", use_videos=False)
+    for _ in range(3):
+        ds.add_frame({"observation.state": np.zeros(12, np.float32), "action": np.zeros(12, np.float32),
+                      "task": "t"})
+    ds.save_episode()
+    ds.finalize()
+    with pytest.raises(DatasetError, match=r"was not ingested by flowpro-ingest: its frames lack "
+                                           r"intervention\.phase, intervention\.index"):
+        build_pairs(BuildConfig(dataset=tmp_path / "plain", round=1, recipe=RECIPE))
+
+
+def test_recipe_robot_must_match_the_dataset(datasets: tuple[Path, Path], tmp_path: Path) -> None:
+    rollout, _ = datasets
+    recipe = tmp_path / "ur5.toml"
+    recipe.write_text('name = "ur5"\n[[arms]]\nname = "arm"\nrobot = "ur5"\nee_frame = "tool0"\n'
+                      'joints = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", '
+                      '"wrist_2_joint", "wrist_3_joint"]\n')
+    with pytest.raises(DatasetError, match=r"the recipe's robot does not match the dataset's joints\. recipe ur5: "
+                                           r"\['shoulder_pan_joint'.*dataset: \['left_shoulder_pan'"):
+        build_pairs(BuildConfig(dataset=rollout, round=1, recipe=load_recipe(recipe)))

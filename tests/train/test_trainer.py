@@ -1,0 +1,86 @@
+"""Trainer smoke tests: parameters change and the loss falls, for SFT and RPRO; config checks; NaN stop."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from flowpro_data.pairs.mixing import MixSchedule
+from flowpro_data.train.objective import LossWeights
+from flowpro_data.train.policy import FlowPolicy, PolicyConfig
+from flowpro_data.train.trainer import TrainConfig, TrainingDivergedError, TupleSet, lr_at, train_round
+
+CFG = PolicyConfig(state_dim=2, action_dim=2, horizon=4, hidden=32, depth=2, time_features=8)
+
+
+def toy_tuples(n: int, seed: int, identical: bool) -> TupleSet:
+    """Good chunks follow the state; bad ones are offset by +1 (a tiny stand-in for pairs)."""
+    g = torch.Generator().manual_seed(seed)
+    s = torch.rand(n, 2, generator=g)
+    good = s[:, None, :].expand(n, 4, 2) * torch.linspace(1, 2, 4)[None, :, None]
+    bad = good + (0.0 if identical else 1.0)
+    return TupleSet(s, good.clone(), bad.clone(), torch.full((n,), identical))
+
+
+def flat_params(m: torch.nn.Module) -> torch.Tensor:
+    return torch.cat([p.detach().flatten() for p in m.parameters()])
+
+
+def test_sft_changes_parameters_and_lowers_the_loss(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    policy = FlowPolicy(CFG)
+    before = flat_params(policy)
+    metrics = tmp_path / "m.jsonl"
+    res = train_round(policy, None, {"sft": toy_tuples(256, 0, True)}, 0,
+                      TrainConfig(method="sft", steps=300, batch_size=32, lr=3e-3, lr_final=1e-3, warmup_steps=10),
+                      schedule=MixSchedule(first_round={"sft": 1.0}), metrics_path=metrics)
+    assert not torch.equal(before, flat_params(policy))
+    assert sum(res.losses[-30:]) / 30 < 0.5 * sum(res.losses[:30]) / 30
+    lines = [json.loads(x) for x in metrics.read_text().splitlines()]
+    assert len(lines) == 300 and {"loss", "l_w", "lr", "grad_norm"} <= set(lines[0])
+
+
+def test_rpro_round_changes_parameters_and_lowers_the_loss() -> None:
+    torch.manual_seed(0)
+    ref = FlowPolicy(CFG)
+    train_round(ref, None, {"sft": toy_tuples(256, 1, True)}, 0,
+                TrainConfig(method="sft", steps=100, batch_size=32, lr=3e-3, lr_final=1e-3, warmup_steps=10),
+                schedule=MixSchedule(first_round={"sft": 1.0}))
+    policy = copy.deepcopy(ref)
+    for p in ref.parameters():
+        p.requires_grad_(False)
+    before = flat_params(policy)
+    res = train_round(policy, ref, {"current": toy_tuples(128, 2, False), "sft": toy_tuples(128, 3, True)}, 1,
+                      TrainConfig(method="rpro", steps=200, batch_size=20, lr=1e-3, lr_final=3e-4, warmup_steps=10,
+                                  weights=LossWeights(beta=10.0)))
+    assert not torch.equal(before, flat_params(policy))
+    assert sum(res.losses[-20:]) / 20 < sum(res.losses[:20]) / 20
+    assert res.r_w and res.r_w[-1] > res.r_l[-1]  # the chosen chunk became relatively more likely
+
+
+def test_config_checks_list_every_problem() -> None:
+    with pytest.raises(ValueError, match="method 'ppo' \\(valid: sft, dagger, dpo, dpo_sft, pro, rpro\\); "
+                                         "steps must be >= 1"):
+        TrainConfig(method="ppo", steps=0)
+
+
+def test_schedule_warms_up_then_decays_to_the_final_lr() -> None:
+    cfg = TrainConfig(steps=1000, lr=1e-3, lr_final=2.5e-4, warmup_steps=100)
+    assert lr_at(0, cfg) == pytest.approx(1e-5)
+    assert lr_at(99, cfg) == pytest.approx(1e-3)
+    assert lr_at(999, cfg) == pytest.approx(2.5e-4, rel=1e-3)
+
+
+def test_divergence_stops_with_a_clear_message_and_keeps_good_weights() -> None:
+    torch.manual_seed(0)
+    policy = FlowPolicy(CFG)
+    bad = toy_tuples(64, 4, True)
+    bad.chosen[0, 0, 0] = float("nan")
+    with pytest.raises(TrainingDivergedError, match="became nan"):
+        train_round(policy, None, {"sft": bad}, 0, TrainConfig(method="sft", steps=50, batch_size=64),
+                    schedule=MixSchedule(first_round={"sft": 1.0}))
+    assert all(torch.isfinite(p).all() for p in policy.parameters())

@@ -1,0 +1,95 @@
+"""flowpro-view's pure parts: phase runs and strips, the scene's entities, the blueprint, the config checks."""
+
+from __future__ import annotations
+
+from itertools import pairwise
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from flowpro_data.errors import UsageError
+from flowpro_data.pairs.align import ArmPoses
+from flowpro_data.view import scene as sc
+from flowpro_data.view.blueprint import make_blueprint
+from flowpro_data.view.build import ViewConfig
+
+
+@given(st.lists(st.integers(0, 2), min_size=1, max_size=60))
+def test_phase_runs_cover_every_frame_once(phases: list[int]) -> None:
+    ph = np.asarray(phases)
+    runs = sc.phase_runs(ph)
+    assert runs[0][0] == 0 and runs[-1][1] == len(ph)
+    for (s, e, p), nxt in zip(runs, [*runs[1:], None], strict=True):
+        assert e > s and (ph[s:e] == p).all()
+        if nxt is not None:
+            assert nxt[0] == e and nxt[2] != p
+
+
+@given(st.lists(st.integers(0, 2), min_size=1, max_size=60))
+def test_phase_strips_join_without_gaps(phases: list[int]) -> None:
+    ph = np.asarray(phases)
+    p = np.random.default_rng(0).normal(size=(len(ph), 3))
+    strips, colors = sc.phase_strips(p, ph)
+    runs = sc.phase_runs(ph)
+    assert len(strips) == len(colors) == len(runs)
+    assert sum(len(s) for s in strips) == len(ph) + len(runs) - 1
+    for a, b in pairwise(strips):
+        np.testing.assert_array_equal(a[-1], b[0])
+    assert colors == [sc.phase_color(r[2]) for r in runs]
+
+
+def test_phase_runs_of_nothing() -> None:
+    assert sc.phase_runs(np.zeros(0, dtype=np.int64)) == []
+
+
+def _arms() -> sc.ArmLayout:
+    return sc.ArmLayout(("left", "right"), (np.arange(3), np.arange(3, 6)),
+                        (("a", "b", "g"), ("c", "d", "h")), (np.eye(4), np.eye(4)))
+
+
+def _poses(T: int, arms: int = 2) -> ArmPoses:
+    p = np.linspace(0, 1, T * arms * 3).reshape(T, arms, 3)
+    return ArmPoses(p, np.broadcast_to(np.eye(3), (T, arms, 3, 3)).copy(), np.zeros((T, arms)))
+
+
+def test_episode_scene_entities_and_rows() -> None:
+    T = 7
+    scene = sc.Scene(fps=30)
+    phase = np.array([0, 0, 1, 1, 1, 0, 0])
+    ep = sc.EpisodeData(3, np.arange(T), np.zeros((T, 6)), phase)
+    sc.episode_scene(scene, ep, _poses(T), _arms(), [("top", np.arange(T), [b"x"] * T)])
+    assert scene.paths() == {"/world/left/episode_path", "/world/right/episode_path", "/world/left/ee",
+                             "/world/right/ee", "/series/joints/left", "/series/joints/right", "/series/phase",
+                             "/cameras/top"}
+    assert all(len(c.frame_index) == T for c in scene.columns)
+
+
+def test_pair_scene_without_intervention_has_no_alignment() -> None:
+    """An SFT tuple has no tau_l / tau_w: only the chunks and the state are shown."""
+    scene = sc.Scene(fps=30)
+    geom = sc.PairGeometry(chosen_p=np.zeros((4, 2, 3)), rejected_p=np.ones((4, 2, 3)), M=_poses(1))
+    sc.pair_scene(scene, geom, _arms())
+    assert scene.paths() == {f"/world/{a}/{w}" for a in ("left", "right") for w in ("chosen", "rejected", "M",
+                                                                                   "M_frame")}
+
+
+@pytest.mark.parametrize("pair", [True, False])
+@pytest.mark.parametrize("cameras", [(), ("top", "left_wrist")])
+def test_blueprint_builds(pair: bool, cameras: tuple[str, ...]) -> None:
+    bp = make_blueprint(cameras, pair=pair, chunk_frames=(10, 39) if pair else None)
+    assert bp is not None
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"episode": -2}, "--episode must be >= 0, got -2"),
+    ({"pair": -1}, "--pair must be >= 0, got -1"),
+    ({"round": 0}, "--round must be >= 1, got 0"),
+    ({"save": Path("a.mp4")}, "--save expects a FILE.rrd, got a.mp4"),
+])
+def test_view_config_rejects(kwargs: dict, message: str) -> None:
+    with pytest.raises(UsageError) as exc:
+        ViewConfig(dataset=Path("ds"), **kwargs)
+    assert str(exc.value) == message
