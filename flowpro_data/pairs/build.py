@@ -150,13 +150,13 @@ def _intervention_tuples(iv: dict[str, Any], frames: Frames, robot: RobotKinemat
     cor = frames.rows(iv["correction_episode_index"], iv["correction_first_frame"], iv["correction_last_frame"])
     q_l, q_w = frames.state[neg], frames.state[cor]
     a_l, a_w = frames.action[neg], frames.action[cor]
-    poses_l, poses_w = robot.poses(q_l), robot.poses(q_w)
+    poses_l, poses_w, command_poses_w = robot.poses(q_l), robot.poses(q_w), robot.poses(a_w)
     picks = np.arange(0, len(neg), cfg.stride)
     nearest, dist = nearest_on(poses_l.at(picks), poses_w, cfg.recipe.alignment)
     ivx = int(iv["intervention_index"])
     for m, m_prime, d in zip(picks, nearest, dist, strict=True):
-        chosen = synthetic_chunk(robot, q_l, poses_l, int(m), poses_w, a_w, int(m_prime), H, fps, cfg.rule,
-                                 cfg.gates)
+        chosen = synthetic_chunk(robot, q_l, poses_l, int(m), command_poses_w, a_w, int(m_prime), H, fps,
+                                 cfg.rule, cfg.gates)
         if chosen.reason is not None:
             summary.failures[chosen.reason] += 1
             continue

@@ -9,8 +9,10 @@ Conventions (H = chunk horizon in frames):
 - chosen (synthetic, for tau_l states): the Cartesian bridge from M to J (interpolate.preferred_chunk)
   solved to joints by IK seeded from M's joints, then the operator's recorded actions after J (exact, no
   IK), held at the end of tau_w.
-The bridge is planned on measured states (where the robot is) while the tail uses commands; at 50-80 ms
-of actuator lag the seam is a few millimetres, far below the gates below.
+The bridge starts at M's measured pose (where the robot is) and ends on the pose of the operator's
+*command* at J, with the command trajectory's velocity there, so it joins the recorded commands that
+follow without a seam. (Ending on the measured state at J instead leaves a jump of the actuator lag,
+50-80 ms of motion, which the joint-speed gate rejects.) M' and J are found on measured states.
 """
 
 from __future__ import annotations
@@ -53,11 +55,14 @@ def held_slice(actions: np.ndarray, start: int, stop: int, horizon: int) -> np.n
 
 
 def synthetic_chunk(robot: RobotKinematics, q_state_l: np.ndarray, poses_l: ArmPoses, m: int,
-                    poses_w: ArmPoses, actions_w: np.ndarray, m_prime: int, horizon: int, fps: int,
+                    command_poses_w: ArmPoses, actions_w: np.ndarray, m_prime: int, horizon: int, fps: int,
                     rule: BridgeRule, gates: ChunkGates) -> ChosenChunk:
-    """The chosen chunk for state m of tau_l aligned to m_prime of tau_w (see module docstring)."""
-    cart = preferred_chunk(poses_l.p_world_ee, poses_l.R_world_ee, poses_l.g, m, poses_w.p_world_ee,
-                           poses_w.R_world_ee, poses_w.g, m_prime, horizon, fps, rule)
+    """The chosen chunk for state m of tau_l aligned to m_prime of tau_w (see module docstring).
+
+    ``command_poses_w`` are the EE poses of tau_w's recorded actions (FK of ``actions_w``).
+    """
+    cart = preferred_chunk(poses_l.p_world_ee, poses_l.R_world_ee, poses_l.g, m, command_poses_w.p_world_ee,
+                           command_poses_w.R_world_ee, command_poses_w.g, m_prime, horizon, fps, rule)
     n_bridge = min(cart.bridge_frames, horizon)
     j = cart.transition_index
     out = np.empty((horizon, robot.dim))

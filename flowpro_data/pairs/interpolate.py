@@ -11,7 +11,9 @@ the gripper, then tau_w onward) but not the transition point J nor the control p
   n_b = clip(ceil(fps * gap_m / max(v_corr, v_floor)), min_bridge, max_bridge) frames and J = M' + n_b
   (clamped to the end of tau_w). Going no faster than the correction keeps the chunk dynamically like
   the demonstrations, and looking ahead (rather than jumping to M') avoids a backwards kink when M lags
-  behind the correction. ``BridgeRule`` holds the knobs.
+  behind the correction. Since J moves ahead as the bridge lengthens, n_b is increased until it also
+  covers ||p_M - p_J|| at that speed (a few fixed-point steps, capped at max_bridge). ``BridgeRule`` holds
+  the knobs.
 - After J the chunk follows tau_w; when tau_w runs out it holds tau_w's last pose (the operator's final
   state), so every chunk has exactly H steps.
 """
@@ -120,11 +122,16 @@ def preferred_chunk(p_l: np.ndarray, R_l: np.ndarray, g_l: np.ndarray, m: int, p
     M (k = 1 .. H); the bridge reaches J at step n_b and then follows tau_w[J + 1 ...].
     """
     n_arms = p_l.shape[1]
-    gap = float(np.linalg.norm(p_l[m] - p_w[m_prime], axis=-1).max())
     speeds = np.linalg.norm(np.diff(p_w, axis=0), axis=-1).max(axis=-1) * fps if len(p_w) > 1 else np.zeros(1)
-    lo, hi = max(m_prime - 2, 0), min(m_prime + 3, len(speeds))
+    lo, hi = max(m_prime - 15, 0), min(m_prime + 16, len(speeds))  # the operator's pace over about 1 s
     v_corr = float(np.median(speeds[lo:hi])) if hi > lo else 0.0
-    n_b = rule.bridge_frames(gap, v_corr, fps)
+    n_b = rule.bridge_frames(float(np.linalg.norm(p_l[m] - p_w[m_prime], axis=-1).max()), v_corr, fps)
+    for _ in range(8):  # J moves ahead as the bridge lengthens: lengthen until it covers M -> J itself
+        j = min(m_prime + n_b, len(p_w) - 1)
+        needed = rule.bridge_frames(float(np.linalg.norm(p_l[m] - p_w[j], axis=-1).max()), v_corr, fps)
+        if needed <= n_b:
+            break
+        n_b = needed
     j = min(m_prime + n_b, len(p_w) - 1)
     s = np.arange(1, n_b + 1) / n_b
     T = n_b / fps

@@ -146,4 +146,4 @@ def test_recipe_robot_must_match_the_dataset(datasets: tuple[Path, Path], tmp_pa
                       '"wrist_2_joint", "wrist_3_joint"]\n')
     with pytest.raises(DatasetError, match=r"the recipe's robot does not match the dataset's joints\. recipe ur5: "
                                            r"\['shoulder_pan_joint'.*dataset: \['left_shoulder_pan'"):
-        build_pairs(BuildConfig(dataset=rollout, round=1, recipe=load_recipe(recipe)))
+        build_pairs(BuildConfig(dataset=rollout, round=9, recipe=load_recipe(recipe)))

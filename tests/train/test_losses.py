@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Iterator
 
 import pytest
 import torch
@@ -20,8 +21,16 @@ from flowpro_data.train.losses import (
 )
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 
-torch.set_default_dtype(torch.float64)
-CFG = PolicyConfig(state_dim=3, action_dim=2, horizon=4, hidden=16, depth=2, time_features=8)
+CFG = PolicyConfig(state_dim=3, action_dim=2, horizon=4, hidden=16, depth=2, time_features=8, n_execute=2)
+
+
+@pytest.fixture(autouse=True)
+def float64() -> Iterator[None]:
+    """The math is checked in float64; the default dtype is restored for the other test modules."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
 
 
 def tiny_policy(seed: int = 0) -> FlowPolicy:
@@ -74,10 +83,11 @@ def test_proximal_term_is_smallest_at_zero_and_grows_with_abs_r(r: float) -> Non
     p = proximal_term(torch.tensor([r, abs(r) + 0.5]))
     assert p[0] >= math.log(2) - 1e-12
     assert p[1] > p[0] - 1e-12  # larger |r| costs more
-    sig = 1 / (1 + math.exp(-r))
-    kl = 0.5 * math.log(0.5 / sig) + 0.5 * math.log(0.5 / (1 - sig)) if 1e-12 < sig < 1 - 1e-12 else None
-    if kl is not None:
-        assert float(p[0]) == pytest.approx(kl + math.log(2), abs=1e-9)
+    def log_sigmoid(x: float) -> float:  # stable in float64 for large |x|
+        return -math.log1p(math.exp(-x)) if x >= 0 else x - math.log1p(math.exp(x))
+
+    kl = 0.5 * (math.log(0.5) - log_sigmoid(r)) + 0.5 * (math.log(0.5) - log_sigmoid(-r))
+    assert float(p[0]) == pytest.approx(kl + math.log(2), rel=1e-9, abs=1e-12)
 
 
 def test_pro_loss_at_the_reference_is_3_log_2() -> None:

@@ -28,7 +28,7 @@ def test_chunk_losses_and_sampling_shapes() -> None:
 
 
 def test_normalisation_round_trip() -> None:
-    cfg = PolicyConfig(state_dim=2, action_dim=3, horizon=4, hidden=8, depth=1)
+    cfg = PolicyConfig(state_dim=2, action_dim=3, horizon=4, hidden=8, depth=1, n_execute=2)
     policy = FlowPolicy(cfg, action_mean=torch.tensor([1.0, -2.0, 0.5]), action_std=torch.tensor([0.1, 2.0, 1.0]))
     x = torch.randn(5, 4, 3)
     assert torch.allclose(policy.unnormalize_actions(policy.normalize_actions(x)), x, atol=1e-6)

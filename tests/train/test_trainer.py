@@ -14,7 +14,7 @@ from flowpro_data.train.objective import LossWeights
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 from flowpro_data.train.trainer import TrainConfig, TrainingDivergedError, TupleSet, lr_at, train_round
 
-CFG = PolicyConfig(state_dim=2, action_dim=2, horizon=4, hidden=32, depth=2, time_features=8)
+CFG = PolicyConfig(state_dim=2, action_dim=2, horizon=4, hidden=32, depth=2, time_features=8, n_execute=2)
 
 
 def toy_tuples(n: int, seed: int, identical: bool) -> TupleSet:
