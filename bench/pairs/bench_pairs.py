@@ -27,10 +27,14 @@ from flowpro_data.sim.session import SimConfig, record_session
 RECIPE = load_recipe("sim_bimanual")
 
 
-def loop_nearest(a: ArmPoses, b: ArmPoses, rows: int) -> float:
-    """The straightforward version: a Python double loop over states, numpy per pair. Seconds per row of a."""
+def loop_nearest(a: ArmPoses, b: ArmPoses, rows: int) -> tuple[float, list[int]]:
+    """The straightforward version: a Python double loop over states, numpy per pair.
+
+    Returns seconds per row of ``a`` and the nearest index of each timed row (checked against the
+    vectorised result)."""
     w = RECIPE.alignment
     t0 = time.perf_counter()
+    found = []
     for i in range(rows):
         best, best_j = np.inf, -1
         for j in range(len(b)):
@@ -42,7 +46,8 @@ def loop_nearest(a: ArmPoses, b: ArmPoses, rows: int) -> float:
                 d += w.w_g * abs(float(a.g[i, arm] - b.g[j, arm]))
             if d < best:
                 best, best_j = d, j
-    return (time.perf_counter() - t0) / rows
+        found.append(best_j)
+    return (time.perf_counter() - t0) / rows, found
 
 
 def trajectories(n: int, work: Path) -> tuple[ArmPoses, ArmPoses]:
@@ -77,7 +82,8 @@ def main() -> int:
     t0 = time.perf_counter()
     idx, _ = nearest_on(a, b, RECIPE.alignment)
     vec_s = time.perf_counter() - t0
-    per_row = loop_nearest(a, b, args.loop_rows)
+    per_row, found = loop_nearest(a, b, args.loop_rows)
+    assert found == idx[: args.loop_rows].tolist(), "vectorised and loop alignments disagree"
     loop_s = per_row * args.states
     res["alignment"] = {"states": args.states, "vectorised_s": round(vec_s, 3), "double_loop_s_extrapolated":
                         round(loop_s, 1), "double_loop_rows_timed": args.loop_rows,
