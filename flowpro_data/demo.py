@@ -1,8 +1,8 @@
 """The end-to-end demo on the built-in simulator (``make demo``).
 
 Records policy rollouts with operator interventions and a few expert demonstrations, ingests both
-into LeRobot v3.0 datasets and prints the ingest summaries and where the datasets are. Later stages
-(pairs, training) join here as they are built.
+into LeRobot v3.0 datasets, builds the round-1 preference pairs (with the demonstrations as SFT
+tuples), and prints the summaries and where everything is. Training joins here as it is built.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     common = ["--episodes", str(args.episodes), "--seed", str(args.seed), "-q"]
-    print(f"[1/3] simulating {args.sessions} rollout session(s) and 1 expert session -> {out / 'logs'}")
+    print(f"[1/4] simulating {args.sessions} rollout session(s) and 1 expert session -> {out / 'logs'}")
     if sim_main(["--out", str(out / "logs" / "rollouts"), "--sessions", str(args.sessions), *common]) != 0:
         return 2
     if sim_main(["--out", str(out / "logs" / "expert"), "--mode", "expert", "--sessions", "1", *common]) != 0:
@@ -44,15 +44,22 @@ def main(argv: list[str] | None = None) -> int:
     reports = {}
     try:
         for step, (name, logs) in enumerate([("rollouts", "rollouts"), ("sft", "expert")], start=2):
-            print(f"[{step}/3] ingesting {logs} logs -> {out / 'datasets' / name}")
+            print(f"[{step}/4] ingesting {logs} logs -> {out / 'datasets' / name}")
             reports[name] = run_ingest(IngestConfig(inputs=(str(out / "logs" / logs),), out=out / "datasets" / name,
                                                     recipe="sim_bimanual", workers=2,
                                                     report=out / "datasets" / f"{name}.ingest-report.json"))
+        print(f"[4/4] building round-1 pairs -> {out / 'datasets' / 'rollouts' / 'pairs'}")
+        from flowpro_data.pairs.build import BuildConfig, build_pairs
+        from flowpro_data.recipe import load_recipe
+
+        pairs = build_pairs(BuildConfig(dataset=out / "datasets" / "rollouts", round=1,
+                                        recipe=load_recipe("sim_bimanual"), sft=out / "datasets" / "sft", stride=2))
     except FlowproError as exc:
         print(f"demo: error: {exc}", file=sys.stderr)
         return 2
     for name, report in reports.items():
         print(f"\n== {name} ==\n{report.summary()}")
+    print(f"\n== pairs ==\n{pairs.text()}")
     print(f"\ndone in {time.perf_counter() - t0:.0f} s. Datasets (LeRobot v3.0): {out / 'datasets'}/rollouts, "
           f"{out / 'datasets'}/sft\nload one with: LeRobotDataset('flowpro/rollouts', root='{out}/datasets/rollouts')")
     return max(r.exit_code for r in reports.values())
