@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from flowpro_data.recipe import AlignmentWeights
 
@@ -49,24 +50,47 @@ def geodesic_angle(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     return np.arctan2(sin, np.clip(cos, -1.0, 1.0))
 
 
+def unit_quaternions(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4) of rotation matrices (..., 3, 3); sign is irrelevant below (|q . q'|)."""
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat().reshape(*R.shape[:-2], 4)
+
+
+def _distance_terms(p_a: np.ndarray, q_a: np.ndarray, g_a: np.ndarray, p_b: np.ndarray, q_b: np.ndarray,
+                    g_b: np.ndarray, w: AlignmentWeights) -> np.ndarray:
+    """d for one arm over all (a, b) pairs, through matrix products (BLAS) rather than per-pair math.
+
+    ||p - p'||^2 = |p|^2 + |p'|^2 - 2 p.p'; the geodesic angle is 4 atan2(|q - q'|, |q + q'|) with
+    |q -+ q'|^2 = 2 -+ 2 |q.q'| for unit quaternions. Both lose only ~1e-8 (m or rad) to cancellation.
+    """
+    d2 = (p_a**2).sum(1)[:, None] + (p_b**2).sum(1)[None, :] - 2.0 * (p_a @ p_b.T)
+    dp = np.sqrt(np.maximum(d2, 0.0))
+    dot = np.minimum(np.abs(q_a @ q_b.T), 1.0)
+    dq = 4.0 * np.arctan2(np.sqrt(2.0 - 2.0 * dot), np.sqrt(2.0 + 2.0 * dot))
+    return w.w_p * dp + w.w_q * dq + w.w_g * np.abs(g_a[:, None] - g_b[None, :])
+
+
 def pairwise_distance(a: ArmPoses, b: ArmPoses, w: AlignmentWeights) -> np.ndarray:
     """The (len(a), len(b)) matrix of weighted distances d, summed over arms."""
-    dp = np.linalg.norm(a.p_world_ee[:, None] - b.p_world_ee[None, :], axis=-1)  # (Ta, Tb, arms)
-    dq = geodesic_angle(a.R_world_ee[:, None], b.R_world_ee[None, :])
-    dg = np.abs(a.g[:, None] - b.g[None, :])
-    return (w.w_p * dp + w.w_q * dq + w.w_g * dg).sum(axis=-1)
+    qa, qb = unit_quaternions(a.R_world_ee), unit_quaternions(b.R_world_ee)
+    return sum(_distance_terms(a.p_world_ee[:, k], qa[:, k], a.g[:, k], b.p_world_ee[:, k], qb[:, k], b.g[:, k], w)
+               for k in range(a.p_world_ee.shape[1]))
 
 
-def nearest_on(a: ArmPoses, b: ArmPoses, w: AlignmentWeights, block: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+def nearest_on(a: ArmPoses, b: ArmPoses, w: AlignmentWeights, block: int = 2048) -> tuple[np.ndarray, np.ndarray]:
     """For every state of ``a`` the index of its nearest state on ``b`` and that distance.
 
     Vectorised in blocks of ``block`` rows of ``a`` so memory stays O(block * len(b)); ties go to the
     earliest state of ``b``.
     """
+    qa, qb = unit_quaternions(a.R_world_ee), unit_quaternions(b.R_world_ee)
+    n_arms = a.p_world_ee.shape[1]
     idx = np.empty(len(a), dtype=np.int64)
     dist = np.empty(len(a), dtype=np.float64)
     for start in range(0, len(a), block):
-        d = pairwise_distance(a.at(slice(start, start + block)), b, w)
-        idx[start:start + len(d)] = np.argmin(d, axis=1)
-        dist[start:start + len(d)] = d[np.arange(len(d)), idx[start:start + len(d)]]
+        sl = slice(start, start + block)
+        d = sum(_distance_terms(a.p_world_ee[sl, k], qa[sl, k], a.g[sl, k], b.p_world_ee[:, k], qb[:, k],
+                                b.g[:, k], w) for k in range(n_arms))
+        rows = np.arange(d.shape[0])
+        idx[sl] = np.argmin(d, axis=1)
+        dist[sl] = d[rows, idx[sl]]
     return idx, dist
