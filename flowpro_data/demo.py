@@ -2,7 +2,8 @@
 
 Records policy rollouts with operator interventions and a few expert demonstrations, ingests both
 into LeRobot v3.0 datasets, builds the round-1 preference pairs (with the demonstrations as SFT
-tuples), and prints the summaries and where everything is. Training joins here as it is built.
+tuples), writes a Rerun recording of a pair, and prints the summaries and where everything is.
+Training joins here as it is built.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     common = ["--episodes", str(args.episodes), "--seed", str(args.seed), "-q"]
-    print(f"[1/4] simulating {args.sessions} rollout session(s) and 1 expert session -> {out / 'logs'}")
+    print(f"[1/5] simulating {args.sessions} rollout session(s) and 1 expert session -> {out / 'logs'}")
     if sim_main(["--out", str(out / "logs" / "rollouts"), "--sessions", str(args.sessions), *common]) != 0:
         return 2
     if sim_main(["--out", str(out / "logs" / "expert"), "--mode", "expert", "--sessions", "1", *common]) != 0:
@@ -44,11 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     reports = {}
     try:
         for step, (name, logs) in enumerate([("rollouts", "rollouts"), ("sft", "expert")], start=2):
-            print(f"[{step}/4] ingesting {logs} logs -> {out / 'datasets' / name}")
+            print(f"[{step}/5] ingesting {logs} logs -> {out / 'datasets' / name}")
             reports[name] = run_ingest(IngestConfig(inputs=(str(out / "logs" / logs),), out=out / "datasets" / name,
                                                     recipe="sim_bimanual", workers=2,
                                                     report=out / "datasets" / f"{name}.ingest-report.json"))
-        print(f"[4/4] building round-1 pairs -> {out / 'datasets' / 'rollouts' / 'pairs'}")
+        print(f"[4/5] building round-1 pairs -> {out / 'datasets' / 'rollouts' / 'pairs'}")
         from flowpro_data.pairs.build import BuildConfig, build_pairs
         from flowpro_data.recipe import load_recipe
 
@@ -57,11 +58,18 @@ def main(argv: list[str] | None = None) -> int:
     except FlowproError as exc:
         print(f"demo: error: {exc}", file=sys.stderr)
         return 2
+    rrd = out / "pairs.rrd"
+    print(f"[5/5] writing a Rerun recording of the first preference pair -> {rrd}")
+    from flowpro_data.view.cli import main as view_main
+
+    if view_main([str(out / "datasets" / "rollouts"), "--save", str(rrd), "-q"]) != 0:
+        return 2
     for name, report in reports.items():
         print(f"\n== {name} ==\n{report.summary()}")
     print(f"\n== pairs ==\n{pairs.text()}")
     print(f"\ndone in {time.perf_counter() - t0:.0f} s. Datasets (LeRobot v3.0): {out / 'datasets'}/rollouts, "
-          f"{out / 'datasets'}/sft\nload one with: LeRobotDataset('flowpro/rollouts', root='{out}/datasets/rollouts')")
+          f"{out / 'datasets'}/sft\nload one with: LeRobotDataset('flowpro/rollouts', root='{out}/datasets/rollouts')"
+          f"\nsee the pair: rerun {rrd}   (or: flowpro-view {out}/datasets/rollouts)")
     return max(r.exit_code for r in reports.values())
 
 

@@ -27,15 +27,17 @@ from lerobot.datasets.io_utils import write_info
 
 from flowpro_data import __version__, profile
 from flowpro_data.errors import DatasetError
+from flowpro_data.keys import (  # noqa: F401 (re-exported: the names of contract 2)
+    ACTION,
+    FLOWPRO_META_PATH,
+    INTERVENTION_INDEX,
+    INTERVENTIONS_PATH,
+    OBS_IMAGES_PREFIX,
+    OBS_STATE,
+    PHASE,
+    camera_key,
+)
 from flowpro_data.recipe import Recipe, VideoSettings
-
-OBS_STATE = "observation.state"
-ACTION = "action"
-OBS_IMAGES_PREFIX = "observation.images."
-PHASE = "intervention.phase"
-INTERVENTION_INDEX = "intervention.index"
-INTERVENTIONS_PATH = "meta/interventions.parquet"
-FLOWPRO_META_PATH = "meta/flowpro.json"
 
 INTERVENTIONS_SCHEMA = pa.schema([
     ("intervention_index", pa.int64()),
@@ -63,10 +65,6 @@ def image_stats(samples_rgb_chw: np.ndarray) -> dict[str, np.ndarray]:
     """Per-channel stats of sampled (N, 3, H, W) uint8 frames in [0, 1], shaped (3, 1, 1) as lerobot stores them."""
     stats = get_feature_stats(samples_rgb_chw, axis=(0, 2, 3), keepdims=True)
     return {k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in stats.items()}
-
-
-def camera_key(name: str) -> str:
-    return OBS_IMAGES_PREFIX + name
 
 
 def dataset_features(record: dict[str, Any]) -> dict[str, dict[str, Any]]:

@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from flowpro_data.errors import DatasetError
-from flowpro_data.ingest.dataset_writer import ACTION, INTERVENTION_INDEX, INTERVENTIONS_PATH, OBS_STATE, PHASE
+from flowpro_data.keys import ACTION, INTERVENTION_INDEX, INTERVENTIONS_PATH, OBS_STATE, PHASE
 
 FRAME_COLUMNS = ("episode_index", "frame_index", OBS_STATE, ACTION, PHASE, INTERVENTION_INDEX)
 

@@ -17,7 +17,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from flowpro_data.errors import DatasetError, UsageError
-from flowpro_data.ingest.dataset_writer import OBS_IMAGES_PREFIX
+from flowpro_data.keys import OBS_IMAGES_PREFIX
 from flowpro_data.pairs.build import pairs_path
 from flowpro_data.pairs.dataset import Frames, read_info, read_interventions
 

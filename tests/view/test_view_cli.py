@@ -135,7 +135,7 @@ def test_pair_rrd_has_every_entity_with_the_right_counts(dataset: Path, pair_rrd
     assert len(component_rows(ents["/series/phase"], "Scalars:scalars")) == n_ep
     blobs = component_rows(ents["/cameras/top"], "EncodedImage:blob")
     assert len(blobs) == n_ep and timeline(ents["/cameras/top"], "frame") == list(range(n_ep))
-    img = cv2.imdecode(np.frombuffer(bytes(blobs[0]), np.uint8), cv2.IMREAD_COLOR)
+    img = cv2.imdecode(np.frombuffer(bytes(blobs[0][0]), np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (*RESOLUTION, 3)
     assert len(component_rows(ents["/state_M/top"], "EncodedImage:blob")) == 1
     assert "/info" in ents and "/world/table" in ents
@@ -163,6 +163,31 @@ def test_pair_rrd_geometry_is_fk_of_the_table(dataset: Path, pair_rrd: Path) -> 
         np.testing.assert_allclose(m, M[0, a], atol=1e-6)
         (link,) = component_rows(ents[f"/world/{arm}/align_link"], "LineStrips3D:strips")[0]
         np.testing.assert_allclose(np.asarray(link), np.stack([m, m_prime]), atol=1e-6)
+
+
+def blueprint_of(path: Path) -> tuple[set[str], list]:
+    """The view origins and the time panel's selection of the .rrd's blueprint."""
+    reader = RrdReader(path)
+    (bp,) = reader.blueprints()
+    origins: set[str] = set()
+    selection: list = []
+    for chunk in reader.stream(store=bp):
+        b = chunk.to_record_batch()
+        for name in b.schema.names:
+            if name.endswith("ViewBlueprint:space_origin"):
+                origins |= {o for row in b.column(name).to_pylist() for o in row}
+            if name.endswith("TimePanelBlueprint:time_selection"):
+                selection += b.column(name).to_pylist()
+    return origins, selection
+
+
+def test_pair_rrd_blueprint_lays_out_every_view(dataset: Path, pair_rrd: Path) -> None:
+    _, row = first_preference(dataset)
+    origins, selection = blueprint_of(pair_rrd)
+    assert origins == {"/world", "/info", "/cameras/top", "/state_M/top", "/series/joints",
+                       "/series/align_distance", "/series/phase"}
+    H = len(row["chosen"])
+    assert selection == [[{"min": row["frame_index"], "max": row["frame_index"] + H - 1}]]
 
 
 def test_recomputed_alignment_matches_build_pairs(dataset: Path) -> None:
@@ -206,6 +231,8 @@ def test_episode_rrd_is_phase_coloured_and_has_no_pair(dataset: Path, tmp_path: 
         assert len(component_rows(ents[f"/world/{arm}/ee"], "Points3D:positions")) == n
         assert f"/world/{arm}/chosen" not in ents and f"/world/{arm}/tau_l" not in ents
     assert "/series/align_distance" not in ents and "/state_M/top" not in ents
+    origins, selection = blueprint_of(out)
+    assert origins == {"/world", "/info", "/cameras/top", "/series/joints", "/series/phase"} and not selection
     assert len(component_rows(ents["/cameras/top"], "EncodedImage:blob")) == n
     assert timeline(ents["/cameras/top"], "time")[:3] == [0, 10**9 // frames.fps, 2 * 10**9 // frames.fps]
 
@@ -233,6 +260,42 @@ def test_without_pairs_the_default_is_episode_0(no_pairs: Path, tmp_path: Path,
     assert "has no pairs tables yet" in capsys.readouterr().out
     ents = read_rrd(out)
     assert "/world/left/episode_path" in ents and "/world/left/chosen" not in ents
+
+
+@pytest.fixture(scope="module")
+def with_sft(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A copy of the dataset with a round 2 that adds SFT tuples from a one-episode expert dataset."""
+    d = tmp_path_factory.mktemp("sft")
+    record_session(d / "expert.mcap", SimConfig(seed=5, episodes=1, mode="expert", cameras=("top",),
+                                                resolution=RESOLUTION))
+    expert = d / "expert"
+    assert run_ingest(IngestConfig(inputs=(str(d / "expert.mcap"),), out=expert)).exit_code == 0
+    ds = d / "ds"
+    shutil.copytree(dataset, ds)
+    build_pairs(BuildConfig(dataset=ds, round=2, recipe=RECIPE, sft=expert, stride=5))
+    return ds, expert
+
+
+def test_sft_pair_shows_the_sft_dataset_episode(with_sft: tuple[Path, Path], tmp_path: Path) -> None:
+    """An SFT row's state lives in the SFT dataset: its episode and camera come from there, no alignment."""
+    ds, expert = with_sft
+    table = pq.read_table(pairs_path(ds, 2), columns=["source", "episode_index", "frame_index"])
+    i = pc.index(table["source"], "sft").as_py()
+    assert i >= 0
+    row = table.slice(i, 1).to_pylist()[0]
+    n = read_frames(expert, require_interventions=False).episode_length[row["episode_index"]]
+    out = tmp_path / "sft.rrd"
+    assert main([str(ds), "--pair", str(i), "--save", str(out), "-q"]) == 0
+    ents = read_rrd(out)
+    for arm in ARMS:
+        assert strip_points(ents, f"/world/{arm}/chosen") == [RECIPE.chunk_horizon]
+        assert f"/world/{arm}/M" in ents
+        assert not {f"/world/{arm}/{w}" for w in ("tau_l", "tau_w", "M_prime", "J", "align_link")} & set(ents)
+        assert len(component_rows(ents[f"/world/{arm}/ee"], "Points3D:positions")) == n
+    assert len(component_rows(ents["/cameras/top"], "EncodedImage:blob")) == n
+    assert "/state_M/top" in ents and "/series/align_distance" not in ents
+    (text,) = component_rows(ents["/info"], "TextDocument:text")
+    assert "round 2" in text[0] and str(expert) in text[0]
 
 
 def _error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
