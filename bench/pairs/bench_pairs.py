@@ -102,7 +102,7 @@ def main() -> int:
         run_ingest(IngestConfig(inputs=tuple(logs), out=ds, workers=2))
     n_iv = len(__import__("pyarrow.parquet", fromlist=["x"]).read_table(ds / "meta" / "interventions.parquet"))
     t0 = time.perf_counter()
-    summary = build_pairs(BuildConfig(dataset=ds, round=1, recipe=RECIPE, overwrite=True))
+    summary = build_pairs(BuildConfig(dataset=ds, round=1, recipe=RECIPE, overwrite=True, workers=2))
     build_s = time.perf_counter() - t0
     n = sum(summary.tuples.values())
     res["build"] = {"interventions": n_iv, "tuples": n, "by_kind": {f"{k}/{s}": v for (k, s), v in

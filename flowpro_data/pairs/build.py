@@ -12,7 +12,9 @@ import json
 import os
 import time
 from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +59,8 @@ class BuildConfig:
     stride: int = 1
     horizon: int | None = None
     overwrite: bool = False
+    workers: int = 1
+    """Processes that build the interventions' tuples in parallel (IK dominates the cost)."""
     rule: BridgeRule = field(default_factory=BridgeRule)
     gates: ChunkGates = field(default_factory=ChunkGates)
 
@@ -67,6 +71,8 @@ class BuildConfig:
             raise UsageError(f"--stride must be >= 1, got {self.stride}")
         if self.horizon is not None and self.horizon < 1:
             raise UsageError(f"--horizon must be >= 1, got {self.horizon}")
+        if self.workers < 1:
+            raise UsageError(f"--workers must be >= 1, got {self.workers}")
 
 
 @dataclass
@@ -122,8 +128,19 @@ def build_pairs(cfg: BuildConfig) -> BuildSummary:
     fps = frames.fps
     summary = BuildSummary(out)
     rows = _Rows()
-    for iv in progress(interventions, desc="interventions", unit="iv"):
-        _intervention_tuples(iv, frames, robot, cfg, H, fps, rows, summary)
+    if cfg.workers > 1 and len(interventions) > 1:
+        n = min(cfg.workers, len(interventions))
+        parts = [interventions[i * len(interventions) // n:(i + 1) * len(interventions) // n] for i in range(n)]
+        with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool:
+            for cols, tuples, failures, distances in pool.map(_build_some, [cfg] * n, parts, [H] * n):
+                for k, v in cols.items():
+                    rows.cols[k] += v
+                summary.tuples.update(tuples)
+                summary.failures.update(failures)
+                summary.distances += distances
+    else:
+        for iv in progress(interventions, desc="interventions", unit="iv"):
+            _intervention_tuples(iv, frames, robot, cfg, H, fps, rows, summary)
     sft_root = None
     if cfg.sft is not None:
         sft = read_frames(cfg.sft, require_interventions=False)
@@ -142,6 +159,17 @@ def build_pairs(cfg: BuildConfig) -> BuildSummary:
     _write(out, rows, H, len(frames.action_names), cfg, fps, sft_root, frames.action_names)
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _build_some(cfg: BuildConfig, interventions: list[dict[str, Any]], H: int
+                ) -> tuple[dict[str, list[Any]], Counter, Counter, list[float]]:
+    """A worker process's share: the tuples of some interventions (rows in order, counters)."""
+    frames = read_frames(cfg.dataset, require_interventions=True)
+    robot = RobotKinematics.from_recipe(cfg.recipe, frames.state_names, str(cfg.dataset))
+    rows, summary = _Rows(), BuildSummary(pairs_path(cfg.dataset, cfg.round))
+    for iv in interventions:
+        _intervention_tuples(iv, frames, robot, cfg, H, frames.fps, rows, summary)
+    return rows.cols, summary.tuples, summary.failures, summary.distances
 
 
 def _intervention_tuples(iv: dict[str, Any], frames: Frames, robot: RobotKinematics, cfg: BuildConfig, H: int,

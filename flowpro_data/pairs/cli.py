@@ -31,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recipe", default="sim_bimanual", help="recipe with the robot's kinematics (default sim_bimanual)")
     p.add_argument("--horizon", type=int, metavar="H", help="chunk length in frames (default: the recipe's)")
     p.add_argument("--overwrite", action="store_true", help="rebuild a round that exists")
+    p.add_argument("--workers", type=int, default=2, metavar="N", help="parallel processes (default 2)")
     p.add_argument("-q", "--quiet", action="store_true")
     return p
 
@@ -43,7 +44,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         cfg = BuildConfig(dataset=args.dataset, round=args.round, recipe=load_recipe(args.recipe), sft=args.sft,
-                          stride=args.stride, horizon=args.horizon, overwrite=args.overwrite)
+                          stride=args.stride, horizon=args.horizon, overwrite=args.overwrite,
+                          workers=args.workers)
         summary = build_pairs(cfg)
     except FlowproError as exc:
         print(f"flowpro-build-pairs: error: {exc}", file=sys.stderr)

@@ -147,3 +147,11 @@ def test_recipe_robot_must_match_the_dataset(datasets: tuple[Path, Path], tmp_pa
     with pytest.raises(DatasetError, match=r"the recipe's robot does not match the dataset's joints\. recipe ur5: "
                                            r"\['shoulder_pan_joint'.*dataset: \['left_shoulder_pan'"):
         build_pairs(BuildConfig(dataset=rollout, round=9, recipe=load_recipe(recipe)))
+
+
+def test_parallel_workers_write_the_same_table(datasets: tuple[Path, Path]) -> None:
+    rollout, _ = datasets
+    one = build_pairs(BuildConfig(dataset=rollout, round=7, recipe=RECIPE, stride=3, workers=1))
+    a = pq.read_table(one.path)
+    two = build_pairs(BuildConfig(dataset=rollout, round=7, recipe=RECIPE, stride=3, workers=2, overwrite=True))
+    assert pq.read_table(two.path).equals(a) and two.tuples == one.tuples
