@@ -20,8 +20,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.interpolate import PchipInterpolator
 
-from flowpro_data.kinematics import IkParams, solve_ik
+from flowpro_data.kinematics import ArmModel, IkParams, fk, solve_ik
 from flowpro_data.pairs.align import ArmPoses
 from flowpro_data.pairs.interpolate import BridgeRule, preferred_chunk
 from flowpro_data.pairs.robot import RobotKinematics
@@ -69,19 +70,47 @@ def synthetic_chunk(robot: RobotKinematics, q_state_l: np.ndarray, poses_l: ArmP
     out[n_bridge:] = held_slice(actions_w, j + 1, len(actions_w) - 1, horizon - n_bridge)
     max_err = 0.0
     q_m = q_state_l[m]
-    params = IkParams(max_iters=30)
     for a, arm in enumerate(robot.arms):
         cols = robot.joint_cols[a]
-        R_target = cart.R_world_ee[:n_bridge, a]
-        res = solve_ik(arm, cart.p_world_ee[:n_bridge, a], R_target, q_m[cols], mode=gates.ik_mode,  # type: ignore[arg-type]
-                       params=params)
-        out[:n_bridge, cols] = res.q_rad
-        max_err = max(max_err, float(res.pos_err_m.max()) if n_bridge else 0.0)
+        q_bridge, err = bridge_joints(arm, cart.p_world_ee[:n_bridge, a], cart.R_world_ee[:n_bridge, a], q_m[cols],
+                                      gates)
+        out[:n_bridge, cols] = q_bridge
+        max_err = max(max_err, float(err.max()) if n_bridge else 0.0)
         gcol = robot.gripper_cols[a]
         if gcol is not None:
             out[:n_bridge, gcol] = robot.gripper_joint_values(a, cart.g[:n_bridge, a])
     reason = gate_reason(robot, q_m, out, max_err, fps, gates)
     return ChosenChunk(out, j, cart.bridge_frames, max_err, reason)
+
+
+KNOT_EVERY = 4
+"""IK is solved at every KNOT_EVERY-th bridge waypoint (and the last); joints in between are interpolated."""
+
+
+def bridge_joints(arm: ArmModel, p_target: np.ndarray, R_target: np.ndarray, q_start: np.ndarray,
+                  gates: ChunkGates) -> tuple[np.ndarray, np.ndarray]:
+    """Joint positions (n, J) for bridge targets (n, 3)/(n, 3, 3), and the position error of each (m).
+
+    Solving IK at every waypoint is what costs (orientation is tracked in the null space of a 5-DOF
+    arm). The bridge is smooth, so IK runs at knots only and the joints between them follow a
+    shape-preserving (PCHIP) interpolation from the start state; FK then checks every waypoint and the
+    few that stray more than half the IK gate are solved exactly, seeded from the interpolation.
+    """
+    n = len(p_target)
+    params = IkParams(max_iters=30)
+    mode = gates.ik_mode
+    knots = sorted(set(range(KNOT_EVERY - 1, n, KNOT_EVERY)) | {n - 1})
+    res = solve_ik(arm, p_target[knots], R_target[knots], q_start, mode=mode, params=params)  # type: ignore[arg-type]
+    xs = np.array([-1, *knots], dtype=np.float64)
+    q = PchipInterpolator(xs, np.vstack([q_start[None], res.q_rad]), axis=0)(np.arange(n, dtype=np.float64))
+    q = np.clip(q, arm.lower_rad, arm.upper_rad)
+    p_fk, _ = fk(arm, q)
+    err = np.linalg.norm(p_fk - p_target, axis=-1)
+    for k in np.flatnonzero(err > gates.max_ik_error_m / 2):
+        fix = solve_ik(arm, p_target[k:k + 1], R_target[k:k + 1], q[k], mode=mode, params=params)  # type: ignore[arg-type]
+        q[k] = fix.q_rad[0]
+        err[k] = fix.pos_err_m[0]
+    return q, err
 
 
 def gate_reason(robot: RobotKinematics, q_start: np.ndarray, chunk: np.ndarray, ik_error_m: float, fps: int,
