@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from flowpro_data.ingest.part import IngestOptions, _resample_segment
+from flowpro_data.ingest.part import IngestOptions, resample_segment
 from flowpro_data.ingest.reader import Decoders, LogReader
 from flowpro_data.ingest.segments import plan_episodes
 from flowpro_data.ingest.source import LogSource
@@ -39,7 +39,7 @@ def planned_frames(log: Path, recipe: Recipe) -> tuple[list, dict[str, list[byte
     pieces = []
     for ep in plan.episodes:
         for si in range(len(ep.segments)):
-            pieces += _resample_segment(ep, si, streams, recipe, opts, [])
+            pieces += resample_segment(ep, si, streams, recipe, opts, [])
     decoders = Decoders(str(log))
     topic_to_cam = {c.topic: c.name for c in streams.cameras}
     jpegs: dict[str, list[bytes]] = {c.name: [] for c in streams.cameras}

@@ -76,8 +76,8 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
     reader = LogReader(source)
     streams = collect_streams(reader, recipe)
     warnings = list(streams.warnings)
-    task = _default_task(opts, streams, source)
-    plan = plan_episodes(_events(streams), streams.t_first_ns, streams.t_last_ns,
+    task = _default_task(opts, streams)
+    plan = plan_episodes(streams.events, streams.t_first_ns, streams.t_last_ns,
                          default_name=Path(source.name).stem, default_task=task)
     warnings += list(plan.warnings)
     errors = [f"episode {name!r} rejected: {why}" for name, why in plan.rejected]
@@ -88,7 +88,7 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
                            f"record an MCAP metadata record {profile.METADATA_NAME!r} with a 'task' key",
                            path=source.name)
         for si in range(len(ep.segments)):
-            pieces += _resample_segment(ep, si, streams, recipe, opts, warnings)
+            pieces += resample_segment(ep, si, streams, recipe, opts, warnings)
     interventions = _locate_interventions(plan.episodes, pieces, warnings)
     if not pieces:
         raise LogError("no frames could be ingested: " + "; ".join(errors + warnings[-3:] or ["log is empty"]),
@@ -100,17 +100,15 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
     return record
 
 
-def _events(streams: LogStreams) -> list:
-    return streams.events
-
-
-def _default_task(opts: IngestOptions, streams: LogStreams, source: LogSource) -> str | None:
+def _default_task(opts: IngestOptions, streams: LogStreams) -> str | None:
+    """The task of logs without episode_start events: --task, then MCAP metadata, then the recipe."""
     meta_task = streams.metadata.get(profile.METADATA_NAME, {}).get("task")
     return opts.task or meta_task or opts.recipe.task
 
 
-def _resample_segment(ep: SessionEpisode, si: int, streams: LogStreams, recipe: Recipe, opts: IngestOptions,
-                      warnings: list[str]) -> list[_Piece]:
+def resample_segment(ep: SessionEpisode, si: int, streams: LogStreams, recipe: Recipe, opts: IngestOptions,
+                     warnings: list[str]) -> list[_Piece]:
+    """Control segment ``si`` of ``ep`` on the frame grid, split at stream gaps into episode pieces."""
     seg = ep.segments[si]
     tol = int(recipe.tolerance_s * 1e9)
     t = grid_times_ns(seg.start_ns, seg.end_ns, recipe.fps)
