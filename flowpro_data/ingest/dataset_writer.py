@@ -113,7 +113,7 @@ class DatasetAssembler:
         features = dataset_features(first_record)
         if append:
             self.meta = LeRobotDatasetMetadata(repo_id, root=root)
-            self.features = {k: v for k, v in self.meta.features.items()}
+            self.features = self.meta.features
         else:
             self.meta = LeRobotDatasetMetadata.create(repo_id=repo_id, fps=recipe.fps, features=features,
                                                       robot_type=recipe.robot_type, root=root, use_videos=True)

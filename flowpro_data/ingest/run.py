@@ -226,7 +226,7 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
         rep.errors += value["errors"]
         rep.counts = value["counts"]
         rep.seconds = value["seconds"]
-        ok_parts.append((i, part_dir))
+        ok_parts.append((i, part_dir, value))
 
     if ok_parts:
         _assemble(out, stage, ok_parts, reports, report, recipe, video, append, cfg)
@@ -237,7 +237,7 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
     return report
 
 
-def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path]], reports: list[LogReport],
+def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path, dict[str, Any]]], reports: list[LogReport],
               report: IngestReport, recipe: Recipe, video: VideoSettings, append: bool, cfg: IngestConfig) -> None:
     # lerobot (and torch) load here, not at import: spawned workers re-import the CLI module
     from flowpro_data.ingest.dataset_writer import DatasetAssembler, prepare_append_copy
@@ -247,13 +247,11 @@ def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path]], reports:
     (stage / "READY").unlink(missing_ok=True)
     if append:
         prepare_append_copy(out, build)
-    first = load_part(ok_parts[0][1])
-    assert first is not None
     logging.getLogger("lerobot").setLevel(logging.WARNING)
     assembler = DatasetAssembler(build, repo_id=cfg.repo_id or f"flowpro/{out.name}", recipe=recipe, video=video,
-                                 append=append, first_record=first[0])
+                                 append=append, first_record=ok_parts[0][2])
     added_any = False
-    for i, part_dir in progress(ok_parts, desc="assembling dataset", unit="log"):
+    for i, part_dir, _ in progress(ok_parts, desc="assembling dataset", unit="log"):
         loaded = load_part(part_dir)
         assert loaded is not None
         record, arrays = loaded

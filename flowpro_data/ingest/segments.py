@@ -82,7 +82,6 @@ class _Open:
     task: str | None
     start_ns: int
     interventions: list[Intervention] = field(default_factory=list)
-    seg_start_ns: int = 0
     policy_since_ns: int = 0  # the policy runs from here (episode start or the last teleop_end)
     active: dict[str, Any] | None = None  # the open intervention: id, stage, times
     error: str | None = None
@@ -117,7 +116,7 @@ def plan_episodes(events: list[RawEvent], t_first_ns: int, t_last_ns: int, *, de
                 warnings.append(f"episode {cur.name!r} has no episode_end (the next episode_start is at {where}); "
                                 "kept up to there with success unknown")
                 _close(cur, ev.t_ns, None, episodes, rejected, warnings, t_first_ns)
-            cur = _Open(str(ev.payload["episode"]), str(ev.payload["task"]), ev.t_ns, seg_start_ns=ev.t_ns,
+            cur = _Open(str(ev.payload["episode"]), str(ev.payload["task"]), ev.t_ns,
                         policy_since_ns=ev.t_ns)
             continue
         if cur is None:
@@ -183,7 +182,6 @@ def _step(cur: _Open, kind: str, ev: RawEvent, where: str, origin: int) -> None:
 def _finish_intervention(cur: _Open, act: dict[str, Any], teleop_end_ns: int) -> None:
     cur.interventions.append(Intervention(act["id"], act["intervention_ns"], act["to_ns"],
                                           act["teleop_start_ns"], teleop_end_ns))
-    cur.seg_start_ns = act["teleop_start_ns"]
     cur.policy_since_ns = teleop_end_ns
     cur.active = None
 

@@ -354,7 +354,7 @@ def _ordered(series: list[JointSeries], expected: tuple[str, ...] | None, role: 
     out: list[JointSeries] = []
     offset = 0
     for s in series:
-        wanted = [n for n in expected[offset:offset + len(s.names)]]
+        wanted = list(expected[offset:offset + len(s.names)])
         if sorted(wanted) != sorted(s.names):
             # topics split the recipe order differently: keep topic order, reorder inside each
             wanted = [n for n in expected if n in s.names]

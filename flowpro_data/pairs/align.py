@@ -82,15 +82,11 @@ def nearest_on(a: ArmPoses, b: ArmPoses, w: AlignmentWeights, block: int = 2048)
     Vectorised in blocks of ``block`` rows of ``a`` so memory stays O(block * len(b)); ties go to the
     earliest state of ``b``.
     """
-    qa, qb = unit_quaternions(a.R_world_ee), unit_quaternions(b.R_world_ee)
-    n_arms = a.p_world_ee.shape[1]
     idx = np.empty(len(a), dtype=np.int64)
     dist = np.empty(len(a), dtype=np.float64)
     for start in range(0, len(a), block):
         sl = slice(start, start + block)
-        d = sum(_distance_terms(a.p_world_ee[sl, k], qa[sl, k], a.g[sl, k], b.p_world_ee[:, k], qb[:, k],
-                                b.g[:, k], w) for k in range(n_arms))
-        rows = np.arange(d.shape[0])
+        d = pairwise_distance(a.at(sl), b, w)
         idx[sl] = np.argmin(d, axis=1)
-        dist[sl] = d[rows, idx[sl]]
+        dist[sl] = d[np.arange(d.shape[0]), idx[sl]]
     return idx, dist
