@@ -91,6 +91,7 @@ class ArmModel:
         self._q_neutral: FloatArray = np.asarray(pin.neutral(model), dtype=np.float64)
         self.T_world_base: FloatArray = base_pose(spec.base_xyz, spec.base_rpy)
         self._M_world_base = pin.SE3(self.T_world_base[:3, :3].copy(), self.T_world_base[:3, 3].copy())
+        self._chain: _SerialChain | None = _serial_chain(self)
 
     @property
     def name(self) -> str:
@@ -151,6 +152,164 @@ class ArmModel:
             out[k] = (self._M_world_base * pin.updateFramePlacement(self.model, self._data, fid)).homogeneous
         return out
 
+    # -- batches of configurations: numpy over the serial chain (Pinocchio per configuration as a fallback) --
+    def ee_poses(self, q_nj: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(p_world_ee (N, 3) m, R_world_ee (N, 3, 3)) for configurations ``q_nj`` (N, n) rad."""
+        q = np.asarray(q_nj, dtype=np.float64)
+        if self._chain is not None:
+            p, R, _ = _chain_kinematics(self._chain, q, self.n_joints, jacobian=False)
+            return p, R
+        p, R = np.empty((len(q), 3)), np.empty((len(q), 3, 3))
+        for t in range(len(q)):
+            p[t], R[t] = self.ee_pose(q[t])
+        return p, R
+
+    def ee_poses_and_jacobians(self, q_nj: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(p (N, 3), R (N, 3, 3), J (N, 6, n)) at configurations ``q_nj`` (N, n); J as in the module doc."""
+        q = np.asarray(q_nj, dtype=np.float64)
+        if self._chain is not None:
+            p, R, J = _chain_kinematics(self._chain, q, self.n_joints, jacobian=True)
+            assert J is not None
+            return p, R, J
+        p, R, J = np.empty((len(q), 3)), np.empty((len(q), 3, 3)), np.empty((len(q), 6, self.n_joints))
+        for t in range(len(q)):
+            p[t], R[t], J[t] = self.ee_pose_and_jacobian(q[t])
+        return p, R, J
+
+
+@dataclass(frozen=True)
+class _SerialChain:
+    """The EE frame's support chain as numpy constants, every arm joint turned to move about (along) z.
+
+    Frames G_k follow each arm joint k's motion, rotated by a constant A_k so that the joint's axis is
+    G_k's z axis: G_k = G_{k-1} C_k Z_k(q_k), with C_k constant (``R_const[k]``, ``p_const[k]``; the
+    first one places joint 0 in the world, URDF joints that are not arm joints are folded in at their
+    neutral position) and Z_k a rotation about z (revolute) or a translation along z (prismatic).
+    The EE frame is G_last (``R_last_ee``, ``p_last_ee``).
+    """
+
+    R_const: tuple[FloatArray, ...]
+    p_const: tuple[FloatArray, ...]
+    revolute: tuple[bool, ...]
+    col: tuple[int, ...]
+    """Each chain joint's position in the recipe's joint order."""
+    R_last_ee: FloatArray
+    p_last_ee: FloatArray
+
+
+def _frame_with_z(axis: FloatArray) -> FloatArray:
+    """A rotation A with A e_z = axis (unit): the joint's motion exp([axis] q) is A Rz(q) A^T."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, axis)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(axis, x), axis], axis=1)
+
+
+def _serial_chain(arm: ArmModel) -> _SerialChain | None:
+    """The arm's EE chain as numpy constants, or None where it cannot be expressed so.
+
+    Pinocchio costs ~25 us per configuration through Python; the batched numpy chain evaluates hundreds
+    of configurations in about the time of a dozen, which is what batched IK needs. Joints must be
+    revolute or prismatic (motion subspace a pure rotation or translation). The chain is checked
+    against Pinocchio at a few configurations, so a joint model it misreads falls back to Pinocchio
+    rather than giving wrong poses.
+    """
+    model, data = arm.model, arm.model.createData()
+    frame = model.frames[arm.ee_frame_id]
+    support: list[int] = []
+    j = int(frame.parentJoint)
+    while j > 0:
+        support.append(j)
+        j = int(model.parents[j])
+    col_of = {int(model.getJointId(name)): k for k, name in enumerate(arm.spec.joints)}
+    q0 = arm.full_q(np.zeros(arm.n_joints))
+    pin.forwardKinematics(model, data, q0)
+    pin.computeJointJacobians(model, data, q0)
+    R_c: list[FloatArray] = []
+    p_c: list[FloatArray] = []
+    revolute: list[bool] = []
+    cols: list[int] = []
+    M = arm._M_world_base.copy()  # from the last aligned frame G (the world at first) to here
+    for jid in reversed(support):
+        if jid not in col_of:
+            M = M * data.liMi[jid]  # held at its neutral position
+            continue
+        S = np.asarray(pin.getJointJacobian(model, data, jid, pin.LOCAL))[:, model.joints[jid].idx_v]
+        lin, ang = float(np.linalg.norm(S[:3])), float(np.linalg.norm(S[3:]))
+        if lin < 1e-12 and abs(ang - 1.0) < 1e-9:
+            revolute.append(True)
+            A = _frame_with_z(S[3:])
+        elif ang < 1e-12 and abs(lin - 1.0) < 1e-9:
+            revolute.append(False)
+            A = _frame_with_z(S[:3])
+        else:
+            return None
+        M = M * model.jointPlacements[jid] * pin.SE3(A, np.zeros(3))
+        R_c.append(np.array(M.rotation))
+        p_c.append(np.array(M.translation))
+        cols.append(col_of[jid])
+        M = pin.SE3(A.T, np.zeros(3))
+    M = M * frame.placement
+    chain = _SerialChain(tuple(R_c), tuple(p_c), tuple(revolute), tuple(cols), np.array(M.rotation),
+                         np.array(M.translation))
+    rng = np.random.default_rng(0)
+    q_check = rng.uniform(np.maximum(arm.lower_rad, -3.0), np.minimum(arm.upper_rad, 3.0), (4, arm.n_joints))
+    p, R, J = _chain_kinematics(chain, q_check, arm.n_joints, jacobian=True)
+    assert J is not None
+    for t in range(len(q_check)):
+        p_ref, R_ref, J_ref = arm.ee_pose_and_jacobian(q_check[t])
+        if not (np.allclose(p[t], p_ref, atol=1e-9) and np.allclose(R[t], R_ref, atol=1e-9)
+                and np.allclose(J[t], J_ref, atol=1e-9)):
+            return None
+    return chain
+
+
+def _chain_kinematics(chain: _SerialChain, q: FloatArray, n_joints: int, *, jacobian: bool
+                      ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+    """Batched EE pose, and the world-aligned Jacobian at the EE origin, of configurations q (N, n).
+
+    A revolute joint's column is (z x (p_ee - o), z), a prismatic one's (z, 0), with z the joint's axis
+    and o its origin in the world frame: the z column and the origin of its aligned frame G_k.
+    Products with the constants are single matrix products over all N (rows of (3N, 3) stacks).
+    """
+    N = len(q)
+    R = np.broadcast_to(np.eye(3), (N, 3, 3))
+    p = np.zeros((N, 3))
+    axes: list[FloatArray] = []
+    origins: list[FloatArray] = []
+    for k, Rc in enumerate(chain.R_const):
+        p = p + (R.reshape(-1, 3) @ chain.p_const[k]).reshape(N, 3)
+        R = (R.reshape(-1, 3) @ Rc).reshape(N, 3, 3)
+        qk = q[:, chain.col[k], None]
+        if chain.revolute[k]:  # R <- R Rz(q): columns x, y turn, z stays
+            c, s = np.cos(qk), np.sin(qk)
+            x, y = R[:, :, 0], R[:, :, 1]
+            turned = np.empty_like(R)
+            turned[:, :, 0] = c * x + s * y
+            turned[:, :, 1] = c * y - s * x
+            turned[:, :, 2] = R[:, :, 2]
+            R = turned
+        else:
+            p = p + R[:, :, 2] * qk
+        axes.append(R[:, :, 2])
+        origins.append(p)
+    p_ee = p + (R.reshape(-1, 3) @ chain.p_last_ee).reshape(N, 3)
+    R_ee = (R.reshape(-1, 3) @ chain.R_last_ee).reshape(N, 3, 3)
+    if not jacobian:
+        return p_ee, R_ee, None
+    J = np.zeros((N, 6, n_joints))
+    for k, (z, o) in enumerate(zip(axes, origins, strict=True)):
+        col = chain.col[k]
+        if chain.revolute[k]:
+            r = p_ee - o
+            J[:, 0, col] = z[:, 1] * r[:, 2] - z[:, 2] * r[:, 1]
+            J[:, 1, col] = z[:, 2] * r[:, 0] - z[:, 0] * r[:, 2]
+            J[:, 2, col] = z[:, 0] * r[:, 1] - z[:, 1] * r[:, 0]
+            J[:, 3:, col] = z
+        else:
+            J[:, :3, col] = z
+    return p_ee, R_ee, J
+
 
 def base_pose(xyz: tuple[float, float, float] | FloatArray,
               rpy: tuple[float, float, float] | FloatArray) -> FloatArray:
@@ -178,12 +337,7 @@ def fk(arm: ArmModel, q_tj: FloatArray) -> tuple[FloatArray, FloatArray]:
     Returns:
         p_world_ee (T, 3) in m and R_world_ee (T, 3, 3), the EE frame in the world frame.
     """
-    q = _as_tj(arm, q_tj)
-    p = np.empty((len(q), 3))
-    R = np.empty((len(q), 3, 3))
-    for t in range(len(q)):
-        p[t], R[t] = arm.ee_pose(q[t])
-    return p, R
+    return arm.ee_poses(_as_tj(arm, q_tj))
 
 
 def frame_jacobian(arm: ArmModel, q_j: FloatArray) -> FloatArray:
@@ -372,6 +526,253 @@ def _solve_one(arm: ArmModel, p_target: FloatArray, R_target: FloatArray | None,
         residual = pos_err
         ok = pos_err < prm.tol_pos_m
     return q, residual, pos_err, rot_err, ok, it
+
+
+def rotation_log(R: FloatArray) -> FloatArray:
+    """Rotation vectors (N, 3) (axis * angle, rad, angle in [0, pi]) of rotations R (N, 3, 3): a batched log3.
+
+    With vee(R - R^T) = 2 sin(theta) a: theta = atan2(|vee| / 2, (tr R - 1) / 2) (accurate at every
+    angle, unlike arccos near 0 and pi) and a = vee / |vee|; near pi, where vee vanishes, the axis
+    comes from the symmetric part (R + R^T) / 2 - cos(theta) I = (1 - cos(theta)) a a^T and only its
+    sign from vee.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    cos = (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) / 2.0
+    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=-1)
+    sin = np.linalg.norm(vee, axis=1) / 2.0
+    theta = np.arctan2(sin, cos)
+    small = theta < 1e-4
+    k = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, sin)))
+    w = k[:, None] * vee
+    near_pi = np.flatnonzero(theta > np.pi - 1e-3)
+    if near_pi.size:
+        Rn, c = R[near_pi], cos[near_pi]
+        B = (Rn + Rn.transpose(0, 2, 1)) / 2.0 - c[:, None, None] * np.eye(3)
+        i = np.argmax(np.diagonal(B, axis1=1, axis2=2), axis=1)
+        a = B[np.arange(len(i)), :, i]
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
+        sign = np.where(np.einsum("ki,ki->k", a, vee[near_pi]) < 0.0, -1.0, 1.0)
+        w[near_pi] = (theta[near_pi] * sign)[:, None] * a
+    return w
+
+
+def _solve_sym3(A: FloatArray, b: FloatArray) -> FloatArray:
+    """x = A^-1 b for symmetric positive definite A (N, 3, 3), b (N, 3, k), in closed form (the adjugate).
+
+    numpy's batched LAPACK costs ~3 us per tiny system; this is a few dozen array operations for all N.
+    Only A's upper triangle is read.
+    """
+    a00, a01, a02 = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    a11, a12, a22 = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
+    c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+    c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    adj = np.stack([c00, c01, c02, c01, c11, c12, c02, c12, c22], axis=-1).reshape(-1, 3, 3)
+    return (adj @ b) / det[:, None, None]
+
+
+def _damped_solve_batch(J: FloatArray, e: FloatArray, damping: float) -> FloatArray:
+    """dq = J^T (J J^T + lambda^2 I)^-1 e for stacked tasks J (N, m, n), e (N, m): (N, n).
+
+    A joint whose column of J is zero gets dq = 0, and the others the solution without it: this is
+    how the batched steps leave out joints per problem.
+    """
+    Jt = J.transpose(0, 2, 1)
+    A = J @ Jt + (damping**2) * np.eye(J.shape[1])
+    y = _solve_sym3(A, e[:, :, None]) if J.shape[1] == 3 else np.linalg.solve(A, e[:, :, None])
+    return (Jt @ y)[:, :, 0]
+
+
+def _limited_step_batch(J: FloatArray, e: FloatArray, q: FloatArray, lo: FloatArray, hi: FloatArray,
+                        damping: float) -> FloatArray:
+    """DLS steps (N, n) for tasks (J (N, m, n), e (N, m)) at q (N, n) that never leave the joint limits.
+
+    Per problem: joints the step would push past a limit are clamped there, their motion is taken out
+    of the task error, and the remaining joints are solved again (an active set, at most n passes);
+    problems whose step stays inside the limits are done after the pass.
+    """
+    N, _, n = J.shape
+    out = np.empty((N, n))
+    todo = np.arange(N)
+    fixed = np.zeros((N, n), dtype=bool)
+    dq_fixed = np.zeros((N, n))
+    dq = np.zeros((N, n))
+    for _ in range(n):
+        Jt, qt = J[todo], q[todo]
+        rhs = e[todo] - (Jt @ dq_fixed[:, :, None])[:, :, 0]
+        dq = np.where(fixed, dq_fixed, _damped_solve_batch(Jt * ~fixed[:, None, :], rhs, damping))
+        q_new = qt + dq
+        over = ~fixed & ((q_new < lo) | (q_new > hi))
+        done = ~over.any(axis=1)
+        out[todo[done]] = dq[done]
+        more = ~done
+        if not more.any():
+            return out
+        todo, dq, fixed = todo[more], dq[more], fixed[more] | over[more]
+        dq_fixed = np.where(over[more], np.clip(q_new[more], lo, hi) - qt[more], dq_fixed[more])
+    out[todo] = np.clip(q[todo] + dq, lo, hi) - q[todo]
+    return out
+
+
+def _nullspace_projectors(A: FloatArray) -> FloatArray:
+    """I - pinv(A) A for A (N, 3, n), singular values under _NULLSPACE_RCOND of the largest treated as zero.
+
+    pinv(A) A = A^T (A A^T)^-1 A when every singular value is kept, which det(G) > rcond^2 tr(G)^3
+    (G = A A^T) guarantees: lambda_min >= det / tr^2 and lambda_max <= tr. The other problems take the
+    SVD (slow in numpy for many tiny matrices, and rare).
+    """
+    N, _, n = A.shape
+    At = A.transpose(0, 2, 1)
+    G = A @ At
+    tr = G[:, 0, 0] + G[:, 1, 1] + G[:, 2, 2]
+    det = (G[:, 0, 0] * (G[:, 1, 1] * G[:, 2, 2] - G[:, 1, 2] ** 2)
+           - G[:, 0, 1] * (G[:, 0, 1] * G[:, 2, 2] - G[:, 1, 2] * G[:, 0, 2])
+           + G[:, 0, 2] * (G[:, 0, 1] * G[:, 1, 2] - G[:, 1, 1] * G[:, 0, 2]))
+    ok = det > (_NULLSPACE_RCOND**2) * tr**3
+    P = np.empty((N, n, n))
+    if ok.any():
+        P[ok] = At[ok] @ _solve_sym3(G[ok], A[ok])
+    bad = np.flatnonzero(~ok)
+    if bad.size:
+        _, s, Vh = np.linalg.svd(A[bad], full_matrices=False)
+        keep = s > _NULLSPACE_RCOND * s[:, :1]
+        Vk = Vh * keep[:, :, None]
+        P[bad] = Vk.transpose(0, 2, 1) @ Vk
+    return np.eye(n) - P
+
+
+def _secondary_step_batch(J1: FloatArray, J2: FloatArray, e2: FloatArray, q: FloatArray, lo: FloatArray,
+                          hi: FloatArray) -> FloatArray:
+    """Steps (N, n) toward tasks (J2, e2) inside the null spaces of J1 (N, 3, n) that never leave the limits.
+
+    Per problem: joints resting on a limit that the step pushes outward are left out (the null space
+    is taken over the other joints); the step is then shortened, never clamped joint by joint, so it
+    stays in the null space and the secondary task cannot undo the primary one.
+    """
+    N, _, n = J1.shape
+    free = np.ones((N, n), dtype=bool)
+    dq = np.zeros((N, n))
+    todo = np.arange(N)
+    for _ in range(n):
+        f = free[todo]
+        mask = f[:, :, None] & f[:, None, :]
+        Nm = _nullspace_projectors(J1[todo] * f[:, None, :]) * mask
+        d = (Nm @ _damped_solve_batch(J2[todo] @ Nm, e2[todo], _SECONDARY_DAMPING)[:, :, None])[:, :, 0]
+        dq[todo] = d
+        qt = q[todo]
+        pushing = f & (((qt <= lo + 1e-9) & (d < 0)) | ((qt >= hi - 1e-9) & (d > 0)))
+        more = pushing.any(axis=1)
+        if not more.any():
+            break
+        free[todo[more]] &= ~pushing[more]
+        todo = todo[more]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        room = np.where(dq > 0, (hi - q) / dq, np.where(dq < 0, (lo - q) / dq, np.inf))
+    return np.clip(room.min(axis=1), 0.0, 1.0)[:, None] * dq
+
+
+def _solve_batch(arm: ArmModel, p_target: FloatArray, R_target: FloatArray | None, q0: FloatArray, mode: IkMode,
+                 prm: IkParams) -> IkResult:
+    """IK for N independent targets (N, 3) / (N, 3, 3), each from its own seed q0 (N, n).
+
+    The damped least-squares iteration of :func:`solve_ik`, run for every target at once: one batched
+    FK/Jacobian and one stacked linear solve per iteration; a target leaves the batch when it stops.
+    """
+    N = len(p_target)
+    lo, hi = arm.lower_rad, arm.upper_rad
+    w = prm.rot_weight_m_per_rad
+    full_pose = mode == "pose" and R_target is not None
+    q = np.clip(np.asarray(q0, dtype=np.float64), lo, hi)
+    pos_err, rot_err = np.full(N, np.nan), np.full(N, np.nan)
+    iters = np.zeros(N, dtype=np.int64)
+    secondary_done = np.zeros(N, dtype=bool)
+    act = np.arange(N)
+    for it in range(prm.max_iters + 1):
+        if not act.size:
+            break
+        qa = q[act]
+        p, R, J = arm.ee_poses_and_jacobians(qa)
+        e_p = p_target[act] - p
+        pe = np.linalg.norm(e_p, axis=1)
+        pos_err[act] = pe
+        e_r = None
+        if R_target is not None:
+            e_r = rotation_log(R_target[act] @ R.transpose(0, 2, 1))
+            re = np.linalg.norm(e_r, axis=1)
+            rot_err[act] = re
+        if it == prm.max_iters:
+            iters[act] = it
+            break
+        if full_pose:
+            assert e_r is not None
+            stop = (pe < prm.tol_pos_m) & (re < prm.tol_rot_rad)
+            go = ~stop
+            Jw = np.concatenate([J[go, :3], w * J[go, 3:]], axis=1)
+            dq = _limited_step_batch(Jw, np.concatenate([e_p[go], w * e_r[go]], axis=1), qa[go], lo, hi,
+                                     prm.damping)
+        else:
+            # Position first; the orientation (if given) only in the position task's null space,
+            # in short steps; the last iterations polish the position alone.
+            dq = np.zeros_like(qa)
+            need = pe >= prm.tol_pos_m
+            if need.any():
+                dq[need] = _limited_step_batch(J[need, :3], e_p[need], qa[need], lo, hi, prm.damping)
+            secondary = np.zeros(len(act), dtype=bool)
+            if e_r is not None and it < prm.max_iters - _POLISH_ITERS:
+                secondary = ~secondary_done[act]
+            if secondary.any():
+                assert e_r is not None
+                s = np.flatnonzero(secondary)
+                Jr = J[s, 3:]
+                dq2 = _secondary_step_batch(J[s, :3], Jr, e_r[s] - (Jr @ dq[s, :, None])[:, :, 0], qa[s] + dq[s],
+                                            lo, hi)
+                size = np.abs(dq2).max(axis=1)
+                finished = size < _SECONDARY_STEP_TOL
+                secondary_done[act[s[finished]]] = True
+                big = ~finished
+                dq[s[big]] += dq2[big] * np.minimum(1.0, _SECONDARY_MAX_STEP_RAD / size[big])[:, None]
+            stop = (pe < prm.tol_pos_m) & ~secondary
+            go = ~stop
+            dq = dq[go]
+        iters[act[stop]] = it
+        step = np.abs(dq).max(axis=1, initial=0.0)
+        dq *= np.where(step > prm.max_step_rad, prm.max_step_rad / np.maximum(step, 1e-300), 1.0)[:, None]
+        act = act[go]
+        q[act] = np.clip(qa[go] + dq, lo, hi)
+    if full_pose:
+        residual = np.hypot(pos_err, w * rot_err)
+        ok = (pos_err < prm.tol_pos_m) & (rot_err < prm.tol_rot_rad)
+    else:
+        residual = pos_err.copy()
+        ok = pos_err < prm.tol_pos_m
+    return IkResult(q_rad=q, residual=residual, pos_err_m=pos_err, rot_err_rad=rot_err, success=ok,
+                    iterations=iters)
+
+
+def _ik_inputs(arm: ArmModel, p_world_target: FloatArray, R_world_target: FloatArray | None, mode: str
+               ) -> tuple[FloatArray, FloatArray | None]:
+    if mode not in ("pose", "position"):
+        raise ValueError(f"unknown IK mode {mode!r}; valid: pose, position")
+    p_t = np.asarray(p_world_target, dtype=np.float64).reshape(-1, 3)
+    R_t = None if R_world_target is None else np.asarray(R_world_target, dtype=np.float64).reshape(-1, 3, 3)
+    if R_t is not None and len(R_t) != len(p_t):
+        raise ValueError(f"{len(p_t)} position targets but {len(R_t)} rotation targets")
+    return p_t, R_t
+
+
+def solve_ik_batch(arm: ArmModel, p_world_target: FloatArray, R_world_target: FloatArray | None,
+                   q_seed: FloatArray, *, mode: IkMode = "pose", params: IkParams | None = None) -> IkResult:
+    """Damped least-squares IK for N independent EE targets, each from its own seed, solved together.
+
+    The same solver as :func:`solve_ik` (see there for ``mode`` and ``params``), and the same result
+    per target up to floating-point rounding, but every target is seeded from its row of ``q_seed``
+    (N, n) instead of the previous solution, so all of them can be iterated at once: a batch costs
+    little more than a single target. ``p_world_target`` (N, 3), ``R_world_target`` (N, 3, 3) or None.
+    """
+    prm = params or IkParams()
+    p_t, R_t = _ik_inputs(arm, p_world_target, R_world_target, mode)
+    q0 = np.asarray(q_seed, dtype=np.float64).reshape(len(p_t), arm.n_joints)
+    return _solve_batch(arm, p_t, R_t, q0, mode, prm)
 
 
 def solve_ik(arm: ArmModel, p_world_target: FloatArray, R_world_target: FloatArray | None,

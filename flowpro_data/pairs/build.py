@@ -12,8 +12,10 @@ import json
 import os
 import time
 from collections import Counter
+from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from itertools import islice
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -27,7 +29,7 @@ from flowpro_data import __version__
 from flowpro_data.console import progress
 from flowpro_data.errors import DatasetError, UsageError
 from flowpro_data.pairs.align import nearest_on
-from flowpro_data.pairs.chunks import ChunkGates, held_slice, synthetic_chunk
+from flowpro_data.pairs.chunks import ChosenChunk, ChunkGates, RollbackStates, held_slice, synthetic_chunks
 from flowpro_data.pairs.dataset import Frames, read_frames, read_interventions
 from flowpro_data.pairs.interpolate import BridgeRule
 from flowpro_data.pairs.robot import RobotKinematics
@@ -139,8 +141,8 @@ def build_pairs(cfg: BuildConfig) -> BuildSummary:
                 summary.failures.update(failures)
                 summary.distances += distances
     else:
-        for iv in progress(interventions, desc="interventions", unit="iv"):
-            _intervention_tuples(iv, frames, robot, cfg, H, fps, rows, summary)
+        _interventions_tuples(progress(interventions, desc="interventions", unit="iv"), frames, robot, cfg, H, fps,
+                              rows, summary)
     sft_root = None
     if cfg.sft is not None:
         sft = read_frames(cfg.sft, require_interventions=False)
@@ -167,24 +169,54 @@ def _build_some(cfg: BuildConfig, interventions: list[dict[str, Any]], H: int
     frames = read_frames(cfg.dataset, require_interventions=True)
     robot = RobotKinematics.from_recipe(cfg.recipe, frames.state_names, str(cfg.dataset))
     rows, summary = _Rows(), BuildSummary(pairs_path(cfg.dataset, cfg.round))
-    for iv in interventions:
-        _intervention_tuples(iv, frames, robot, cfg, H, frames.fps, rows, summary)
+    _interventions_tuples(interventions, frames, robot, cfg, H, frames.fps, rows, summary)
     return rows.cols, summary.tuples, summary.failures, summary.distances
 
 
-def _intervention_tuples(iv: dict[str, Any], frames: Frames, robot: RobotKinematics, cfg: BuildConfig, H: int,
-                         fps: int, rows: _Rows, summary: BuildSummary) -> None:
+IV_BATCH = 8
+"""Interventions whose synthetic chunks are solved together: batched IK costs per iteration of the batch,
+so many chunks cost little more than a few. Each chunk's result does not depend on the batch it is in
+(the IK treats every target alone), so the table is the same for any batching and number of workers."""
+
+
+@dataclass(frozen=True)
+class _Rollback:
+    """One intervention's segments (rows of ``Frames``) and the tau_l states that become preference tuples."""
+
+    iv: dict[str, Any]
+    neg: np.ndarray
+    cor: np.ndarray
+    distances: np.ndarray
+    states: RollbackStates
+
+
+def _interventions_tuples(interventions: Iterable[dict[str, Any]], frames: Frames, robot: RobotKinematics,
+                          cfg: BuildConfig, H: int, fps: int, rows: _Rows, summary: BuildSummary) -> None:
+    """The tuples of interventions, in order; the chosen chunks of IV_BATCH interventions at a time are solved
+    as one batch."""
+    pending = iter(interventions)
+    while batch := [_rollback(iv, frames, robot, cfg) for iv in islice(pending, IV_BATCH)]:
+        chosen = synthetic_chunks(robot, [b.states for b in batch], H, fps, cfg.rule, cfg.gates)
+        for b, c in zip(batch, chosen, strict=True):
+            _intervention_tuples(b, c, frames, cfg, H, rows, summary)
+
+
+def _rollback(iv: dict[str, Any], frames: Frames, robot: RobotKinematics, cfg: BuildConfig) -> _Rollback:
     neg = frames.rows(iv["negative_episode_index"], iv["negative_first_frame"], iv["negative_last_frame"])
     cor = frames.rows(iv["correction_episode_index"], iv["correction_first_frame"], iv["correction_last_frame"])
-    q_l, q_w = frames.state[neg], frames.state[cor]
-    a_l, a_w = frames.action[neg], frames.action[cor]
+    q_l, q_w, a_w = frames.state[neg], frames.state[cor], frames.action[cor]
     poses_l, poses_w, command_poses_w = robot.poses(q_l), robot.poses(q_w), robot.poses(a_w)
     picks = np.arange(0, len(neg), cfg.stride)
     nearest, dist = nearest_on(poses_l.at(picks), poses_w, cfg.recipe.alignment)
+    return _Rollback(iv, neg, cor, dist, RollbackStates(q_l, poses_l, command_poses_w, a_w, picks, nearest))
+
+
+def _intervention_tuples(rb: _Rollback, chosen_chunks: list[ChosenChunk], frames: Frames, cfg: BuildConfig, H: int,
+                         rows: _Rows, summary: BuildSummary) -> None:
+    iv, neg, cor = rb.iv, rb.neg, rb.cor
+    a_l, a_w = frames.action[neg], frames.action[cor]
     ivx = int(iv["intervention_index"])
-    for m, m_prime, d in zip(picks, nearest, dist, strict=True):
-        chosen = synthetic_chunk(robot, q_l, poses_l, int(m), command_poses_w, a_w, int(m_prime), H, fps,
-                                 cfg.rule, cfg.gates)
+    for m, d, chosen in zip(rb.states.m, rb.distances, chosen_chunks, strict=True):
         if chosen.reason is not None:
             summary.failures[chosen.reason] += 1
             continue

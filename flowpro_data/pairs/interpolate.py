@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowpro_data.kinematics import rotation_log
+
 
 @dataclass(frozen=True)
 class BridgeRule:
@@ -80,19 +82,20 @@ def _log_so3(R: np.ndarray) -> np.ndarray:
     return w * (angle / (2.0 * math.sin(angle)))
 
 
-def _exp_so3(w: np.ndarray) -> np.ndarray:
+def _exp_so3(w: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """exp([s_k w]) for every s_k: (len(s), 3, 3), by Rodrigues' formula about the fixed axis of w."""
     angle = float(np.linalg.norm(w))
     K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    s = np.asarray(s, dtype=np.float64)[:, None, None]
     if angle < 1e-12:
-        return np.eye(3) + K
+        return np.eye(3) + s * K
     K = K / angle
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
+    return np.eye(3) + np.sin(s * angle) * K + (1 - np.cos(s * angle)) * (K @ K)
 
 
 def slerp(R0: np.ndarray, R1: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Geodesic interpolation R0 exp(s log(R0^T R1)) on SO(3): (len(s), 3, 3)."""
-    w = _log_so3(R0.T @ R1)
-    return np.stack([R0 @ _exp_so3(si * w) for si in s])
+    return R0 @ _exp_so3(_log_so3(R0.T @ R1), s)
 
 
 @dataclass(frozen=True)
@@ -119,35 +122,92 @@ def preferred_chunk(p_l: np.ndarray, R_l: np.ndarray, g_l: np.ndarray, m: int, p
     """The synthetic preferred chunk for state m of tau_l, aligned to m_prime on tau_w.
 
     Arrays are (T, arms, ...) as in ``ArmPoses``. Step k of the chunk is the target for the frame after
-    M (k = 1 .. H); the bridge reaches J at step n_b and then follows tau_w[J + 1 ...].
+    M (k = 1 .. H); the bridge reaches J at step n_b and then follows tau_w[J + 1 ...]. One state of
+    :func:`preferred_chunks`.
     """
-    n_arms = p_l.shape[1]
+    return preferred_chunks(p_l, R_l, g_l, np.array([m]), p_w, R_w, g_w, np.array([m_prime]), horizon, fps,
+                            rule)[0]
+
+
+def bridge_plan(p_l: np.ndarray, m: np.ndarray, p_w: np.ndarray, m_prime: np.ndarray, fps: int, rule: BridgeRule
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(n_b (K,), J (K,)): the bridge length in frames and the transition index on tau_w of each state m[k].
+
+    See the module docstring: the operator's pace is the median EE speed of tau_w over about 1 s
+    around M', and n_b grows until the bridge covers M -> J at that pace.
+    """
     speeds = np.linalg.norm(np.diff(p_w, axis=0), axis=-1).max(axis=-1) * fps if len(p_w) > 1 else np.zeros(1)
-    lo, hi = max(m_prime - 15, 0), min(m_prime + 16, len(speeds))  # the operator's pace over about 1 s
-    v_corr = float(np.median(speeds[lo:hi])) if hi > lo else 0.0
-    n_b = rule.bridge_frames(float(np.linalg.norm(p_l[m] - p_w[m_prime], axis=-1).max()), v_corr, fps)
-    for _ in range(8):  # J moves ahead as the bridge lengthens: lengthen until it covers M -> J itself
-        j = min(m_prime + n_b, len(p_w) - 1)
-        needed = rule.bridge_frames(float(np.linalg.norm(p_l[m] - p_w[j], axis=-1).max()), v_corr, fps)
-        if needed <= n_b:
-            break
-        n_b = needed
-    j = min(m_prime + n_b, len(p_w) - 1)
-    s = np.arange(1, n_b + 1) / n_b
-    T = n_b / fps
-    p = np.empty((horizon, n_arms, 3))
-    R = np.empty((horizon, n_arms, 3, 3))
-    g = np.empty((horizon, n_arms))
-    n_bridge = min(n_b, horizon)
-    for a in range(n_arms):
-        P = c1_control_points(p_l[m, a], ee_velocity(p_l[:, a], m, fps), p_w[j, a], ee_velocity(p_w[:, a], j, fps), T)
-        p[:n_bridge, a] = cubic_bezier(*P, s)[:n_bridge]
-        R[:n_bridge, a] = slerp(R_l[m, a], R_w[j, a], s)[:n_bridge]
-        g[:n_bridge, a] = ((1 - s) * g_l[m, a] + s * g_w[j, a])[:n_bridge]
-    rest = horizon - n_bridge
-    if rest > 0:
-        follow = np.minimum(np.arange(j + 1, j + 1 + rest), len(p_w) - 1)  # hold the last pose past the end
-        p[n_bridge:] = p_w[follow]
-        R[n_bridge:] = R_w[follow]
-        g[n_bridge:] = g_w[follow]
-    return CartesianChunk(p, R, g, j, n_b)
+    last = len(p_w) - 1
+    n_b = np.empty(len(m), dtype=np.int64)
+    j_out = np.empty(len(m), dtype=np.int64)
+    pace: dict[int, float] = {}
+    block = max(1, 2**16 // max(p_w[:, :, 0].size, 1))  # states per distance block: a few MB at most
+    for k0 in range(0, len(m), block):
+        gaps_block = np.linalg.norm(p_l[m[k0:k0 + block], None] - p_w[None], axis=-1).max(axis=-1)  # (k, T_w) m
+        for k in range(k0, min(k0 + block, len(m))):
+            mp = int(m_prime[k])
+            if mp not in pace:
+                lo, hi = max(mp - 15, 0), min(mp + 16, len(speeds))  # the operator's pace over about 1 s
+                pace[mp] = float(np.median(speeds[lo:hi])) if hi > lo else 0.0
+            v_corr = pace[mp]
+            gaps = gaps_block[k - k0].tolist()  # M to every state of tau_w, worst arm
+            n = rule.bridge_frames(gaps[mp], v_corr, fps)
+            for _ in range(8):  # J moves ahead as the bridge lengthens: lengthen until it covers M -> J itself
+                needed = rule.bridge_frames(gaps[min(mp + n, last)], v_corr, fps)
+                if needed <= n:
+                    break
+                n = needed
+            n_b[k], j_out[k] = n, min(mp + n, last)
+    return n_b, j_out
+
+
+def _central_velocity(p: np.ndarray, i: np.ndarray, fps: int) -> np.ndarray:
+    """:func:`ee_velocity` at every index of i: (len(i), ...)."""
+    lo, hi = np.maximum(i - 1, 0), np.minimum(i + 1, len(p) - 1)
+    span = np.maximum(hi - lo, 1).reshape((-1,) + (1,) * (p.ndim - 1))  # hi == lo only for T = 1: p[hi] - p[lo] = 0
+    return (p[hi] - p[lo]) * fps / span
+
+
+def preferred_chunks(p_l: np.ndarray, R_l: np.ndarray, g_l: np.ndarray, m: np.ndarray, p_w: np.ndarray,
+                     R_w: np.ndarray, g_w: np.ndarray, m_prime: np.ndarray, horizon: int, fps: int,
+                     rule: BridgeRule) -> list[CartesianChunk]:
+    """:func:`preferred_chunk` for the states m (K,) of one tau_l, aligned to m_prime (K,), computed together.
+
+    The Bezier bridges, Slerps and gripper ramps of all K chunks and all arms are evaluated as arrays
+    (K, H, arms, ...); steps past a bridge take tau_w's poses after J, holding its last one.
+    """
+    m = np.asarray(m, dtype=np.int64)
+    m_prime = np.asarray(m_prime, dtype=np.int64)
+    n_b, j = bridge_plan(p_l, m, p_w, m_prime, fps, rule)
+    step = np.arange(horizon)
+    in_bridge = step[None] < np.minimum(n_b, horizon)[:, None]  # (K, H)
+    s = (step[None] + 1) / n_b[:, None]  # (K, H): bridge parameter of step k (> 1 past the bridge)
+    T = (n_b / fps)[:, None, None]
+    P0, P3 = p_l[m], p_w[j]  # (K, arms, 3)
+    P1 = P0 + _central_velocity(p_l, m, fps) * T / 3.0
+    P2 = P3 - _central_velocity(p_w, j, fps) * T / 3.0
+    s4 = s[:, :, None, None]
+    bezier = (((1 - s4) ** 3) * P0[:, None] + 3 * ((1 - s4) ** 2) * s4 * P1[:, None]
+              + 3 * (1 - s4) * s4**2 * P2[:, None] + s4**3 * P3[:, None])
+    w = rotation_log((R_l[m].transpose(0, 1, 3, 2) @ R_w[j]).reshape(-1, 3, 3)).reshape(len(m), -1, 3)
+    angle = np.linalg.norm(w, axis=-1)  # (K, arms)
+    tiny = angle < 1e-12
+    K = _skew(w / np.where(tiny, 1.0, angle)[..., None])[:, None]  # (K, 1, arms, 3, 3)
+    th = s[:, :, None] * angle[:, None]  # (K, H, arms)
+    c1 = np.where(tiny[:, None], s[:, :, None], np.sin(th))[..., None, None]
+    c2 = np.where(tiny[:, None], 0.0, 1 - np.cos(th))[..., None, None]
+    R_bridge = R_l[m][:, None] @ (np.eye(3) + c1 * K + c2 * (K @ K))
+    g_bridge = (1 - s[:, :, None]) * g_l[m][:, None] + s[:, :, None] * g_w[j][:, None]
+    follow = np.clip(j[:, None] + 1 + step[None] - np.minimum(n_b, horizon)[:, None], 0, len(p_w) - 1)  # (K, H)
+    p = np.where(in_bridge[:, :, None, None], bezier, p_w[follow])
+    R = np.where(in_bridge[:, :, None, None, None], R_bridge, R_w[follow])
+    g = np.where(in_bridge[:, :, None], g_bridge, g_w[follow])
+    return [CartesianChunk(p[k], R[k], g[k], int(j[k]), int(n_b[k])) for k in range(len(m))]
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """Skew matrices [v]x (..., 3, 3) of vectors v (..., 3)."""
+    K = np.zeros((*v.shape[:-1], 3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return K
