@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Final
 
 OBS_STATE: Final = "observation.state"
+OBS_ENV_STATE: Final = "observation.environment_state"
 ACTION: Final = "action"
 OBS_IMAGES_PREFIX: Final = "observation.images."
 PHASE: Final = "intervention.phase"

@@ -102,6 +102,9 @@ class Topics:
     action: tuple[str, ...] = (profile.TOPIC_ACTION,)
     state_joints: tuple[str, ...] | None = None
     action_joints: tuple[str, ...] | None = None
+    environment_state: tuple[str, ...] = ()
+    """Optional JointState-typed topics of world state (a simulator's object poses), concatenated in order
+    into ``observation.environment_state`` (lerobot's key for object state, as in pusht and aloha-sim)."""
 
 
 @dataclass(frozen=True)
@@ -197,6 +200,7 @@ def recipe_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Recipe:
         action=tuple(tp.get("action", (profile.TOPIC_ACTION,))),
         state_joints=tuple(tp["state_joints"]) if "state_joints" in tp else None,
         action_joints=tuple(tp["action_joints"]) if "action_joints" in tp else None,
+        environment_state=tuple(tp.get("environment_state", ())),
     )
     arms = []
     for a in raw.get("arms", []):

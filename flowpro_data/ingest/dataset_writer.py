@@ -32,6 +32,7 @@ from flowpro_data.keys import (  # noqa: F401 (re-exported: the names of contrac
     FLOWPRO_META_PATH,
     INTERVENTION_INDEX,
     INTERVENTIONS_PATH,
+    OBS_ENV_STATE,
     OBS_IMAGES_PREFIX,
     OBS_STATE,
     PHASE,
@@ -73,6 +74,9 @@ def dataset_features(record: dict[str, Any]) -> dict[str, dict[str, Any]]:
         OBS_STATE: {"dtype": "float32", "shape": (len(record["state_names"]),), "names": record["state_names"]},
         ACTION: {"dtype": "float32", "shape": (len(record["action_names"]),), "names": record["action_names"]},
     }
+    env_names = record.get("environment_names") or []
+    if env_names:
+        features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (len(env_names),), "names": env_names}
     for cam in record["cameras"]:
         features[camera_key(cam["name"])] = {"dtype": "video", "shape": (cam["height"], cam["width"], 3),
                                              "names": ["height", "width", "channels"]}
@@ -164,6 +168,7 @@ class DatasetAssembler:
             OBS_STATE: arrays["state"].astype(np.float32),
             ACTION: arrays["action"].astype(np.float32),
             PHASE: phase,
+            **({OBS_ENV_STATE: arrays["env"].astype(np.float32)} if record.get("environment_names") else {}),
             INTERVENTION_INDEX: index_col,
             "timestamp": (frame_index / fps).astype(np.float32),
             "frame_index": frame_index.astype(np.int64),

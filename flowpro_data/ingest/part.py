@@ -62,6 +62,8 @@ class _Piece:
     segment_index: int
     t_ns: np.ndarray
     state: np.ndarray
+    env: np.ndarray
+    """(T, E) environment state (E = 0 when the log has none)."""
     action: np.ndarray
     phase: np.ndarray
     ivid: np.ndarray
@@ -131,6 +133,11 @@ def resample_segment(ep: SessionEpisode, si: int, streams: LogStreams, recipe: R
         q, ok = interpolate_joints(s.t_ns, s.position, t, tol)
         note(ok, s.topic)
         states.append(q)
+    envs = [np.zeros((len(t), 0))]
+    for s in streams.environment:
+        x, ok = interpolate_joints(s.t_ns, s.position, t, tol)
+        note(ok, s.topic)
+        envs.append(x)
     actions = []
     for s in streams.action:
         idx, ok = hold_index(s.t_ns, t, tol, seg.start_ns)
@@ -148,6 +155,7 @@ def resample_segment(ep: SessionEpisode, si: int, streams: LogStreams, recipe: R
         phase[inside] = lab.phase
         ivid[inside] = lab.intervention_id
     state = np.concatenate(states, axis=1).astype(np.float32)
+    env = np.concatenate(envs, axis=1).astype(np.float32)
     action = np.concatenate(actions, axis=1).astype(np.float32)
     if gaps:
         warnings.append(f"episode {ep.name!r}: " + "; ".join(gaps) + " -> split into separate episodes")
@@ -156,7 +164,7 @@ def resample_segment(ep: SessionEpisode, si: int, streams: LogStreams, recipe: R
         if b - a < opts.min_episode_frames:
             warnings.append(f"episode {ep.name!r}: dropped a {b - a}-frame stretch between gaps")
             continue
-        pieces.append(_Piece(ep, si, t[a:b], state[a:b], action[a:b], phase[a:b], ivid[a:b],
+        pieces.append(_Piece(ep, si, t[a:b], state[a:b], env[a:b], action[a:b], phase[a:b], ivid[a:b],
                              {k: v[a:b] for k, v in cam_src.items()}))
     lost = int((~valid).sum())
     if lost and not gaps:
@@ -269,6 +277,7 @@ def _save(part_dir: Path, source: LogSource, sha256: str, pieces: list[_Piece], 
     arrays = {
         "t_ns": np.concatenate([p.t_ns for p in pieces]),
         "state": np.concatenate([p.state for p in pieces]),
+        "env": np.concatenate([p.env for p in pieces]),
         "action": np.concatenate([p.action for p in pieces]),
         "phase": np.concatenate([p.phase for p in pieces]),
         "ivid": np.concatenate([p.ivid for p in pieces]),
@@ -283,6 +292,7 @@ def _save(part_dir: Path, source: LogSource, sha256: str, pieces: list[_Piece], 
         "sha256": sha256,
         "state_names": [n for s in streams.state for n in s.names],
         "action_names": [n for s in streams.action for n in s.names],
+        "environment_names": [n for s in streams.environment for n in s.names],
         "episodes": [{"session_episode": p.session.name, "task": p.session.task, "success": p.session.success,
                       "segment": p.segment_index, "length": len(p.t_ns), "t0_ns": int(p.t_ns[0])} for p in pieces],
         "interventions": interventions,

@@ -37,7 +37,7 @@ class IngestConfig:
 
     inputs: tuple[str, ...]
     out: Path
-    recipe: str | None = None
+    recipe: str | Path | Recipe | None = None
     task: str | None = None
     workers: int = 1
     append: bool = False
@@ -148,7 +148,10 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
     if out.exists() and not (cfg.append or cfg.overwrite):
         raise DatasetError(f"output {out} exists; pass --append to add to it or --overwrite to replace it")
     append = cfg.append and out.exists()
-    recipe = load_recipe(cfg.recipe) if cfg.recipe else inferred_recipe()
+    if isinstance(cfg.recipe, Recipe):
+        recipe = cfg.recipe
+    else:
+        recipe = load_recipe(cfg.recipe) if cfg.recipe else inferred_recipe()
     video = recipe.video
     if cfg.codec == "h264":
         video = H264_VIDEO

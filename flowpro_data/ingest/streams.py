@@ -77,6 +77,8 @@ class LogStreams:
     state: list[JointSeries]
     action: list[JointSeries]
     cameras: list[CameraIndex]
+    environment: list[JointSeries]
+    """The recipe's optional environment-state topics that the log has (in recipe order)."""
     events: list[RawEvent]
     topics: list[str]
     metadata: dict[str, dict[str, str]]
@@ -180,7 +182,8 @@ def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
     path = reader.source.name
     decoders = Decoders(path)
     counts: dict[str, TopicCounts] = {}
-    joints: dict[str, _JointAcc] = {t: _JointAcc(t) for t in (*recipe.topics.state, *recipe.topics.action)}
+    joints: dict[str, _JointAcc] = {t: _JointAcc(t) for t in (*recipe.topics.state, *recipe.topics.action,
+                                                             *recipe.topics.environment_state)}
     cams: dict[str, _CamAcc] = {}
     cam_by_topic: dict[str, str] | None = dict((t, n) for n, t in (recipe.cameras or {}).items()) \
         if recipe.cameras is not None else None
@@ -215,6 +218,7 @@ def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
     action = [_finish_joint(joints[t], recipe, path) for t in recipe.topics.action]
     state = _ordered(state, recipe.expected_state_joints, "state", path)
     action = _ordered(action, recipe.expected_action_joints, "action", path)
+    environment = [_finish_joint(joints[t], recipe, path) for t in recipe.topics.environment_state if t in topics]
     cameras = []
     for topic, acc in cams.items():
         if acc.shape is None:
@@ -232,7 +236,8 @@ def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
             warnings.append(f"file {path}, topic {topic}: dropped {c.non_finite} message(s) holding NaN or inf")
         if c.corrupt:
             warnings.append(f"file {path}, topic {topic}: dropped {c.corrupt} corrupt or undecodable message(s)")
-    return LogStreams(state=state, action=action, cameras=cameras, events=events, topics=topics,
+    return LogStreams(state=state, action=action, cameras=cameras, environment=environment, events=events,
+                      topics=topics,
                       metadata=reader.metadata, counts=counts, warnings=warnings,
                       t_first_ns=int(t_first or 0), t_last_ns=int(t_last or 0))
 

@@ -23,7 +23,7 @@ from flowpro_data.sim.operator import FailureMonitor, OperatorParams, Teleoperat
 from flowpro_data.sim.physics import BimanualSim
 from flowpro_data.sim.policy import Policy
 from flowpro_data.sim.render import SceneRenderer
-from flowpro_data.sim.scene import CubeState, FloatArray, Placement
+from flowpro_data.sim.scene import CUBE_FEATURE_NAMES, CubeState, FloatArray, Placement, cube_features
 from flowpro_data.sim.timing import ACTION_TIMING, CAMERA_TIMING, JOINT_STATE_TIMING, StreamClock
 
 Mode = Literal["rollout", "expert"]
@@ -77,6 +77,8 @@ class Streams:
     state_topic: str
     action_topic: str
     camera_topics: dict[str, str]
+    environment_topic: str | None = None
+    """Where the cube pose is logged (scene.CUBE_FEATURE_NAMES) at the control rate; None: not logged."""
     counts: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -94,6 +96,14 @@ class Streams:
         self.recorder.joint_state(log, self.joint_names, q_meas, qd_rad_s, stamp_ns=stamp, topic=self.state_topic)
         self._count(self.state_topic)
         return log
+
+    def environment(self, t_true_ns: int, cube: CubeState) -> None:
+        """Log the cube pose (privileged simulator state, exact and unjittered)."""
+        if self.environment_topic is None:
+            return
+        self.recorder.joint_state(t_true_ns, CUBE_FEATURE_NAMES, cube_features(cube.xyz_m, cube.yaw_rad),
+                                  topic=self.environment_topic)
+        self._count(self.environment_topic)
 
     def action(self, t_true_ns: int, q_target_rad: FloatArray) -> None:
         stamp, log = self._act.times(t_true_ns)
@@ -190,6 +200,8 @@ class EpisodeRunner:
         self._hist_q.append(sim.q_rad.copy())
         self._hist_log_ns.append(log_ns)
         self._hist_cube.append(sim.cube)
+        if sim.tick_count % sim.params.ticks_per_control == 0:
+            self.streams.environment(t_ns, sim.cube)
         if self.renderer is None:
             return
         due_ns = self._t0_ns + (self._frame * 1_000_000_000) // CAMERA_HZ

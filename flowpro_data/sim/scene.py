@@ -91,6 +91,17 @@ def yaw_of(R: FloatArray) -> float:
     return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
+CUBE_FEATURE_NAMES: tuple[str, ...] = ("cube_x_m", "cube_y_m", "cube_z_m", "cube_cos4yaw", "cube_sin4yaw")
+"""The simulator's environment state (observation.environment_state): the cube centre in the world frame
+and its yaw as (cos 4 psi, sin 4 psi), which is smooth and the same for the four yaws a cube looks alike at,
+so linear resampling and a policy's input never see a wrap-around."""
+
+
+def cube_features(xyz_m: FloatArray, yaw_rad: float) -> FloatArray:
+    """(5,) environment-state vector of a cube pose (CUBE_FEATURE_NAMES)."""
+    return np.array([*np.asarray(xyz_m, dtype=np.float64)[:3], np.cos(4 * yaw_rad), np.sin(4 * yaw_rad)])
+
+
 @dataclass(frozen=True)
 class CubeState:
     """The cube: pose in the world, which arm holds it, its pose in that arm's EE frame, fall speed.

@@ -132,11 +132,13 @@ def record_session(path: str | Path, cfg: SimConfig, policy: Policy | None = Non
     rng_epoch, rng_place, rng_streams, rng_operator = (
         np.random.default_rng(s) for s in np.random.SeedSequence(cfg.seed).spawn(4))
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     metadata = {"task": task, "recipe": recipe.name, "source": "flowpro-sim", "seed": str(cfg.seed),
                 "mode": cfg.mode, "ood": str(cfg.ood).lower()}
     results: list[EpisodeResult] = []
     with Recorder(path, encoding=cfg.encoding, atomic=True, metadata=metadata) as rec:
-        streams = Streams(rec, rng_streams, sim.joint_names, state_topic, action_topic, camera_topics)
+        env_topic = recipe.topics.environment_state[0] if recipe.topics.environment_state else None
+        streams = Streams(rec, rng_streams, sim.joint_names, state_topic, action_topic, camera_topics, env_topic)
         runner = EpisodeRunner(sim, streams, renderer, policy or ScriptedPolicy(sim), rng_operator, mode=cfg.mode,
                                task=task, time_limit_s=cfg.time_limit_s, operator=cfg.operator)
         t_ns = session_epoch_ns(rng_epoch)

@@ -14,7 +14,7 @@ from sim_log_reader import Log, field_of, header_stamp_ns, read_log
 from flowpro_data import profile
 from flowpro_data.errors import UsageError
 from flowpro_data.recipe import load_recipe
-from flowpro_data.sim import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, SessionSummary, SimConfig
+from flowpro_data.sim import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, SessionSummary, SimConfig, scene
 
 Record = Callable[..., tuple[Path, SessionSummary]]
 TASK = "pick up the cube and place it in the bin"
@@ -58,13 +58,17 @@ def test_the_clock_starts_at_a_realistic_epoch(record: Record) -> None:
 def test_topics_schemas_and_metadata(rollouts: list) -> None:
     _, _, log = rollouts[0]
     assert log.profile == profile.PROFILE
-    assert set(log.topics) == {"/joint_states", "/action", "/camera/top/compressed", "/flowpro/events"}
+    assert set(log.topics) == {"/joint_states", "/action", "/camera/top/compressed", "/flowpro/events",
+                               "/sim/cube_pose"}
     assert log.encodings == {"/joint_states": "cdr", "/action": "cdr", "/camera/top/compressed": "cdr",
-                             "/flowpro/events": "json"}
+                             "/flowpro/events": "json", "/sim/cube_pose": "cdr"}
     assert log.metadata["flowpro"]["task"] == TASK == load_recipe().task
     names = tuple(field_of(log.topics["/joint_states"][0].msg, "name"))
     assert names == load_recipe().joint_names
     assert tuple(field_of(log.topics["/action"][0].msg, "name")) == names
+    cube = log.topics["/sim/cube_pose"]
+    assert tuple(field_of(cube[0].msg, "name")) == scene.CUBE_FEATURE_NAMES
+    assert len(cube) == pytest.approx(len(log.topics["/action"]), abs=2)  # one per control step
     image = log.topics["/camera/top/compressed"][0].msg
     assert image.format == "jpeg" and image.header.frame_id == "top"
     assert cv2.imdecode(np.frombuffer(bytes(image.data), np.uint8), cv2.IMREAD_COLOR).shape == (48, 64, 3)
