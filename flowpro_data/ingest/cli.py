@@ -20,8 +20,16 @@ Inputs may be .mcap files, directories of them, or ROS 2 bag directories (metada
 Without --recipe, joint names come from the JointState messages on /joint_states and /action,
 cameras from /camera/NAME/compressed, and the frame rate is 30 fps.
 
+With --from-lerobot SRC_DATASET (no logs), a LeRobot v3.0 dataset that already marks operator frames
+(lerobot's DAgger rollout: column intervention; HIL-SERL: complementary_info.is_intervention) becomes
+such a dataset: at every takeover the policy's last --negative-seconds before it are tau_l (phase 1),
+the operator's frames are tau_w (phase 2), and the episode is split there. Frames are rewritten, the
+source's mp4 files are hard-linked (or copied), never decoded or re-encoded; the source is not modified.
+A source episode whose operator drives from its first frame is left out and reported.
+
 Exit status: 0 every log ingested (or already present); 1 some logs rejected or only partly
-recovered, the rest ingested; 2 bad usage or nothing ingested.
+recovered (with --from-lerobot: some source episodes left out), the rest ingested; 2 bad usage or
+nothing ingested.
 """
 
 EPILOG = """\
@@ -29,13 +37,14 @@ examples:
   flowpro-ingest logs/ --out datasets/pick_v1 --recipe sim_bimanual
   flowpro-ingest new_logs/*.mcap --out datasets/pick_v1 --append --workers 2
   flowpro-ingest demo.mcap --out datasets/sft --task "pick up the cube" --codec h264
+  flowpro-ingest --from-lerobot ~/.cache/huggingface/lerobot/me/rollout_pick --out datasets/pick_dagger
 """
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="flowpro-ingest", description=DESCRIPTION, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("inputs", nargs="+", metavar="LOG_OR_DIR", help=".mcap files, directories, or ROS 2 bags")
+    p.add_argument("inputs", nargs="*", metavar="LOG_OR_DIR", help=".mcap files, directories, or ROS 2 bags")
     p.add_argument("--out", required=True, type=Path, metavar="DATASET", help="dataset directory to write")
     p.add_argument("--recipe", metavar="R", help="recipe name (e.g. sim_bimanual) or path to a .toml file")
     p.add_argument("--task", help="task string for logs without episode_start events")
@@ -49,6 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", type=Path, metavar="FILE", help="write the JSON ingest report here "
                    "(default: DATASET.ingest-report.json beside the dataset)")
     p.add_argument("--repo-id", help="LeRobot repo_id stored in the metadata (default flowpro/<dataset name>)")
+    p.add_argument("--from-lerobot", type=Path, metavar="SRC_DATASET",
+                   help="import a LeRobot v3.0 dataset with DAgger or HIL-SERL intervention columns instead of logs")
+    p.add_argument("--negative-seconds", type=float, metavar="S",
+                   help="with --from-lerobot: seconds of policy execution before each takeover that become "
+                   "tau_l (default 1)")
     p.add_argument("-v", "--verbose", action="count", default=0)
     p.add_argument("-q", "--quiet", action="store_true")
     return p
@@ -57,14 +71,54 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _check_mode(parser, args)
     setup_logging(args.verbose, args.quiet)
-    from flowpro_data.ingest.run import IngestConfig, run_ingest  # heavy imports only once arguments parse
     report_path = args.report or args.out.parent / f"{args.out.name}.ingest-report.json"
+    if args.from_lerobot is not None:
+        return _from_lerobot(args, report_path)
+    from flowpro_data.ingest.run import IngestConfig, run_ingest  # heavy imports only once arguments parse
     try:
         cfg = IngestConfig(inputs=tuple(args.inputs), out=args.out, recipe=args.recipe, task=args.task,
                            workers=args.workers, append=args.append, overwrite=args.overwrite, force=args.force,
                            codec=args.codec, report=report_path, repo_id=args.repo_id)
         report = run_ingest(cfg)
+    except FlowproError as exc:
+        print(f"flowpro-ingest: error: {exc}", file=sys.stderr)
+        return 2
+    if not args.quiet:
+        print(report.summary())
+        print(f"report: {report_path}")
+    return report.exit_code
+
+
+LOG_ONLY_OPTIONS = ("recipe", "task", "append", "force", "codec")
+
+
+def _check_mode(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Logs or --from-lerobot, not both; options of one mode are refused in the other (exit status 2)."""
+    if args.from_lerobot is None:
+        if not args.inputs:
+            parser.error("the following arguments are required: LOG_OR_DIR (or --from-lerobot SRC_DATASET)")
+        if args.negative_seconds is not None:
+            parser.error("--negative-seconds applies to --from-lerobot only")
+        return
+    if args.inputs:
+        parser.error(f"--from-lerobot takes no logs, got {' '.join(args.inputs)}")
+    given = [f"--{o}" for o in LOG_ONLY_OPTIONS if getattr(args, o) not in (None, False)]
+    if args.workers != 1:
+        given.append("--workers")
+    if given:
+        parser.error(f"{', '.join(given)} cannot be used with --from-lerobot (they apply to logs)")
+
+
+def _from_lerobot(args: argparse.Namespace, report_path: Path) -> int:
+    from flowpro_data.ingest.from_lerobot import DEFAULT_NEGATIVE_SECONDS, FromLerobotConfig, run_from_lerobot
+
+    try:
+        cfg = FromLerobotConfig(source=args.from_lerobot, out=args.out, overwrite=args.overwrite,
+                                negative_seconds=args.negative_seconds if args.negative_seconds is not None
+                                else DEFAULT_NEGATIVE_SECONDS, repo_id=args.repo_id, report=report_path)
+        report = run_from_lerobot(cfg)
     except FlowproError as exc:
         print(f"flowpro-ingest: error: {exc}", file=sys.stderr)
         return 2
