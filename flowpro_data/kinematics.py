@@ -156,10 +156,12 @@ class ArmModel:
     def ee_poses(self, q_nj: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(p_world_ee (N, 3) m, R_world_ee (N, 3, 3)) for configurations ``q_nj`` (N, n) rad."""
         q = np.asarray(q_nj, dtype=np.float64)
-        if self._chain is not None:
-            p, R, _ = _chain_kinematics(self._chain, q, self.n_joints, jacobian=False)
-            return p, R
         p, R = np.empty((len(q), 3)), np.empty((len(q), 3, 3))
+        if self._chain is not None:
+            for b in range(0, len(q), _CHAIN_BLOCK):
+                p[b:b + _CHAIN_BLOCK], R[b:b + _CHAIN_BLOCK], _ = _chain_kinematics(
+                    self._chain, q[b:b + _CHAIN_BLOCK], self.n_joints, jacobian=False)
+            return p, R
         for t in range(len(q)):
             p[t], R[t] = self.ee_pose(q[t])
         return p, R
@@ -167,14 +169,22 @@ class ArmModel:
     def ee_poses_and_jacobians(self, q_nj: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(p (N, 3), R (N, 3, 3), J (N, 6, n)) at configurations ``q_nj`` (N, n); J as in the module doc."""
         q = np.asarray(q_nj, dtype=np.float64)
-        if self._chain is not None:
-            p, R, J = _chain_kinematics(self._chain, q, self.n_joints, jacobian=True)
-            assert J is not None
-            return p, R, J
         p, R, J = np.empty((len(q), 3)), np.empty((len(q), 3, 3)), np.empty((len(q), 6, self.n_joints))
+        if self._chain is not None:
+            for b in range(0, len(q), _CHAIN_BLOCK):
+                blk = slice(b, b + _CHAIN_BLOCK)
+                p[blk], R[blk], J_blk = _chain_kinematics(self._chain, q[blk], self.n_joints, jacobian=True)
+                assert J_blk is not None
+                J[blk] = J_blk
+            return p, R, J
         for t in range(len(q)):
             p[t], R[t], J[t] = self.ee_pose_and_jacobian(q[t])
         return p, R, J
+
+
+_CHAIN_BLOCK = 2048
+"""Configurations evaluated together by the numpy chain: its temporaries stay in cache (~1 us per
+configuration; three times that for 25k at once)."""
 
 
 @dataclass(frozen=True)
@@ -278,8 +288,12 @@ def _chain_kinematics(chain: _SerialChain, q: FloatArray, n_joints: int, *, jaco
     axes: list[FloatArray] = []
     origins: list[FloatArray] = []
     for k, Rc in enumerate(chain.R_const):
-        p = p + (R.reshape(-1, 3) @ chain.p_const[k]).reshape(N, 3)
-        R = (R.reshape(-1, 3) @ Rc).reshape(N, 3, 3)
+        if k:
+            p = p + (R.reshape(-1, 3) @ chain.p_const[k]).reshape(N, 3)
+            R = (R.reshape(-1, 3) @ Rc).reshape(N, 3, 3)
+        else:  # from the world: no product needed
+            p = np.broadcast_to(chain.p_const[0], (N, 3))
+            R = np.broadcast_to(Rc, (N, 3, 3))
         qk = q[:, chain.col[k], None]
         if chain.revolute[k]:  # R <- R Rz(q): columns x, y turn, z stays
             c, s = np.cos(qk), np.sin(qk)

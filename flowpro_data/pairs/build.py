@@ -134,7 +134,7 @@ def build_pairs(cfg: BuildConfig) -> BuildSummary:
         n = min(cfg.workers, len(interventions))
         parts = [interventions[i * len(interventions) // n:(i + 1) * len(interventions) // n] for i in range(n)]
         with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool:
-            for cols, tuples, failures, distances in pool.map(_build_some, [cfg] * n, parts, [H] * n):
+            for cols, tuples, failures, distances in pool.map(_build_some, [cfg] * n, [frames] * n, parts, [H] * n):
                 for k, v in cols.items():
                     rows.cols[k] += v
                 summary.tuples.update(tuples)
@@ -163,17 +163,19 @@ def build_pairs(cfg: BuildConfig) -> BuildSummary:
     return summary
 
 
-def _build_some(cfg: BuildConfig, interventions: list[dict[str, Any]], H: int
+def _build_some(cfg: BuildConfig, frames: Frames, interventions: list[dict[str, Any]], H: int
                 ) -> tuple[dict[str, list[Any]], Counter, Counter, list[float]]:
-    """A worker process's share: the tuples of some interventions (rows in order, counters)."""
-    frames = read_frames(cfg.dataset, require_interventions=True)
+    """A worker process's share: the tuples of some interventions (rows in order, counters).
+
+    The frames come from the parent (pickled, ~10 ms for 50k frames) rather than being read again (~1 s).
+    """
     robot = RobotKinematics.from_recipe(cfg.recipe, frames.state_names, str(cfg.dataset))
     rows, summary = _Rows(), BuildSummary(pairs_path(cfg.dataset, cfg.round))
     _interventions_tuples(interventions, frames, robot, cfg, H, frames.fps, rows, summary)
     return rows.cols, summary.tuples, summary.failures, summary.distances
 
 
-IV_BATCH = 8
+IV_BATCH = 32
 """Interventions whose synthetic chunks are solved together: batched IK costs per iteration of the batch,
 so many chunks cost little more than a few. Each chunk's result does not depend on the batch it is in
 (the IK treats every target alone), so the table is the same for any batching and number of workers."""

@@ -21,11 +21,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
 
 from flowpro_data.kinematics import ArmModel, IkParams, solve_ik_batch
 from flowpro_data.pairs.align import ArmPoses
-from flowpro_data.pairs.interpolate import BridgeRule, CartesianChunk, preferred_chunks
+from flowpro_data.pairs.interpolate import BridgeRule, pchip_interpolate, preferred_chunk_arrays
 from flowpro_data.pairs.robot import RobotKinematics
 
 GATE_REASONS = ("ik_residual", "joint_limit", "joint_speed")
@@ -90,41 +89,49 @@ def synthetic_chunks(robot: RobotKinematics, interventions: Sequence[RollbackSta
     """The chosen chunks of the given states of many interventions: one list per intervention, in order.
 
     Each chunk is what :func:`synthetic_chunk` defines. The Cartesian bridges of an intervention are
-    built together (:func:`preferred_chunks`), and the IK of all bridges of all interventions runs as
-    one batch per arm (:func:`bridge_joints_batch`), which is where the time goes.
+    built together (:func:`preferred_chunk_arrays`), and the IK of all bridges of all interventions
+    runs as one batch per arm (:func:`bridge_joints_padded`), which is where the time goes. All B
+    chunks are held as arrays (B, H, ...) padded past each bridge.
     """
-    carts: list[CartesianChunk] = []
-    owner: list[tuple[int, RollbackStates, int]] = []  # (position in interventions, it, state index) of each chunk
-    for i_iv, iv in enumerate(interventions):
+    step = np.arange(horizon)
+    carts, follows, starts = [], [], []
+    for iv in interventions:
         pl, pw = iv.poses_l, iv.command_poses_w
-        carts += preferred_chunks(pl.p_world_ee, pl.R_world_ee, pl.g, iv.m, pw.p_world_ee, pw.R_world_ee, pw.g,
-                                  iv.m_prime, horizon, fps, rule)
-        owner += [(i_iv, iv, k) for k in range(len(iv.m))]
-    n_bridge = [min(c.bridge_frames, horizon) for c in carts]
-    q_m = [iv.q_state_l[int(iv.m[k])] for _, iv, k in owner]
-    outs = []
-    for (_, iv, _), c, nb in zip(owner, carts, n_bridge, strict=True):
-        out = np.empty((horizon, robot.dim))
-        out[nb:] = held_slice(iv.actions_w, c.transition_index + 1, len(iv.actions_w) - 1, horizon - nb)
-        outs.append(out)
-    max_err = np.zeros(len(carts))
+        c = preferred_chunk_arrays(pl.p_world_ee, pl.R_world_ee, pl.g, iv.m, pw.p_world_ee, pw.R_world_ee, pw.g,
+                                   iv.m_prime, horizon, fps, rule)
+        n_bridge = np.minimum(c.bridge_frames, horizon)
+        # after the bridge: the operator's commands from J + 1 on, the last one held (held_slice)
+        follow = np.clip(c.transition_index[:, None] + 1 + step[None] - n_bridge[:, None], 0, len(iv.actions_w) - 1)
+        carts.append(c)
+        follows.append(iv.actions_w[follow])
+        starts.append(iv.q_state_l[np.asarray(iv.m, dtype=np.int64)])
+    if not carts:
+        return []
+    p = np.concatenate([c.p_world_ee for c in carts])
+    R = np.concatenate([c.R_world_ee for c in carts])
+    g = np.concatenate([c.g for c in carts])
+    transition = np.concatenate([c.transition_index for c in carts])
+    bridge_frames = np.concatenate([c.bridge_frames for c in carts])
+    n_bridge = np.minimum(bridge_frames, horizon)
+    out = np.concatenate(follows)  # (B, H, D)
+    q_start = np.concatenate(starts)  # (B, D)
+    in_bridge = step[None] < n_bridge[:, None]  # (B, H)
+    max_err = np.zeros(len(out))
     for a, arm in enumerate(robot.arms):
         cols = robot.joint_cols[a]
-        q_start = np.stack([q[cols] for q in q_m]) if q_m else np.empty((0, len(cols)))
-        bridges = list(zip(carts, n_bridge, strict=True))
-        q_bridges, errs = bridge_joints_batch(arm, [c.p_world_ee[:nb, a] for c, nb in bridges],
-                                              [c.R_world_ee[:nb, a] for c, nb in bridges], q_start, gates)
+        q_bridge, err = bridge_joints_padded(arm, p[:, :, a], R[:, :, a], n_bridge, q_start[:, cols], gates)
+        out[:, :, cols] = np.where(in_bridge[:, :, None], q_bridge, out[:, :, cols])
+        max_err = np.maximum(max_err, np.where(in_bridge, err, 0.0).max(axis=1, initial=0.0))
         gcol = robot.gripper_cols[a]
-        for i, (out, c, nb) in enumerate(zip(outs, carts, n_bridge, strict=True)):
-            out[:nb, cols] = q_bridges[i]
-            if nb:
-                max_err[i] = max(max_err[i], float(errs[i].max()))
-            if gcol is not None:
-                out[:nb, gcol] = robot.gripper_joint_values(a, c.g[:nb, a])
-    chosen: list[list[ChosenChunk]] = [[] for _ in interventions]
-    for i, ((i_iv, _, _), c, out) in enumerate(zip(owner, carts, outs, strict=True)):
-        reason = gate_reason(robot, q_m[i], out, float(max_err[i]), fps, gates)
-        chosen[i_iv].append(ChosenChunk(out, c.transition_index, c.bridge_frames, float(max_err[i]), reason))
+        if gcol is not None:
+            out[:, :, gcol] = np.where(in_bridge, robot.gripper_joint_values(a, g[:, :, a]), out[:, :, gcol])
+    reasons = gate_reasons(robot, q_start, out, max_err, fps, gates)
+    chosen: list[list[ChosenChunk]] = []
+    b = 0
+    for iv in interventions:
+        chosen.append([ChosenChunk(out[i], int(transition[i]), int(bridge_frames[i]), float(max_err[i]), reasons[i])
+                       for i in range(b, b + len(iv.m))])
+        b += len(iv.m)
     return chosen
 
 
@@ -147,71 +154,91 @@ def bridge_joints(arm: ArmModel, p_target: np.ndarray, R_target: np.ndarray, q_s
     arm). The bridge is smooth, so IK runs at knots only and the joints between them follow a
     shape-preserving (PCHIP) interpolation from the start state; FK then checks every waypoint and the
     few that stray more than half the IK gate are solved exactly, seeded from the interpolation.
-    One bridge of :func:`bridge_joints_batch`.
+    One bridge of :func:`bridge_joints_padded`.
     """
-    q, err = bridge_joints_batch(arm, [p_target], [R_target], np.asarray(q_start)[None], gates)
+    n = len(p_target)
+    q, err = bridge_joints_padded(arm, np.asarray(p_target)[None], np.asarray(R_target)[None], np.array([n]),
+                                  np.asarray(q_start)[None], gates)
     return q[0], err[0]
 
 
-def bridge_joints_batch(arm: ArmModel, p_targets: Sequence[np.ndarray], R_targets: Sequence[np.ndarray],
-                        q_start: np.ndarray, gates: ChunkGates) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """:func:`bridge_joints` for B bridges of one arm at once: joints (n_b, J) and errors (n_b,) per bridge.
+def bridge_joints_padded(arm: ArmModel, p_target: np.ndarray, R_target: np.ndarray, lengths: np.ndarray,
+                         q_start: np.ndarray, gates: ChunkGates) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`bridge_joints` for B bridges of one arm at once: joints (B, H, J) and position errors (B, H) m.
 
-    Bridge b has targets p_targets[b] (n_b, 3), R_targets[b] (n_b, 3, 3) and starts at q_start[b] (J,).
-    The k-th knots of all bridges are solved as one IK batch, each seeded from its own bridge's
-    previous knot (the first from the start state), exactly as a per-bridge sequence would be; the
-    strays of all bridges are then solved as one more batch. Bridges of equal length share one PCHIP.
+    Bridge b's targets are the first lengths[b] steps of p_target (B, H, 3) and R_target (B, H, 3, 3)
+    (the rest is padding, and so is the output there); it starts at q_start[b] (J,). The k-th knots of
+    all bridges are solved as one IK batch, each seeded from its own bridge's previous knot (the
+    first from the start state), as a per-bridge sequence would be; the strays of all bridges are
+    then solved as one more batch. Bridges of equal length share one PCHIP evaluation.
     """
     mode = gates.ik_mode
-    B = len(p_targets)
-    lengths = [len(p) for p in p_targets]
-    knots = [bridge_knots(n) for n in lengths]
-    q_knots = [np.empty((len(k), arm.n_joints)) for k in knots]
-    seed = np.asarray(q_start, dtype=np.float64).reshape(B, arm.n_joints).copy()
-    for k in range(max((len(kn) for kn in knots), default=0)):
-        live = [b for b in range(B) if len(knots[b]) > k]
-        p = np.stack([p_targets[b][knots[b][k]] for b in live])
-        R = np.stack([R_targets[b][knots[b][k]] for b in live])
-        res = solve_ik_batch(arm, p, R, seed[live], mode=mode, params=BRIDGE_IK)  # type: ignore[arg-type]
-        for i, b in enumerate(live):
-            q_knots[b][k] = res.q_rad[i]
+    B, H = p_target.shape[:2]
+    J = arm.n_joints
+    lengths = np.asarray(lengths, dtype=np.int64)
+    q_start = np.asarray(q_start, dtype=np.float64).reshape(B, J)
+    # knot k of bridge b: KNOT_EVERY * k + KNOT_EVERY - 1 for the first n // KNOT_EVERY, then n - 1 unless it is one
+    n_regular = lengths // KNOT_EVERY
+    extra = (lengths % KNOT_EVERY != 0) & (lengths > 0)
+    k_idx = np.arange(H // KNOT_EVERY + 1)[None]
+    knot_pos = np.where(k_idx == n_regular[:, None], lengths[:, None] - 1, KNOT_EVERY * k_idx + KNOT_EVERY - 1)
+    knot_ok = (k_idx < n_regular[:, None]) | ((k_idx == n_regular[:, None]) & extra[:, None])
+    q_knots = np.zeros((B, k_idx.shape[1], J))
+    seed = q_start.copy()
+    for k in range(k_idx.shape[1]):
+        live = np.flatnonzero(knot_ok[:, k])
+        if not live.size:
+            break
+        pos = knot_pos[live, k]
+        res = solve_ik_batch(arm, p_target[live, pos], R_target[live, pos], seed[live], mode=mode,  # type: ignore[arg-type]
+                             params=BRIDGE_IK)
+        q_knots[live, k] = res.q_rad
         seed[live] = res.q_rad
-    q_out: list[np.ndarray] = [np.empty((n, arm.n_joints)) for n in lengths]
-    for n in sorted(set(lengths)):
-        group = [b for b in range(B) if lengths[b] == n]
-        if not n:
-            continue
-        xs = np.array([-1, *knots[group[0]]], dtype=np.float64)
-        ys = np.stack([np.vstack([q_start[b][None], q_knots[b]]) for b in group], axis=1)  # (K + 1, G, J)
-        q = PchipInterpolator(xs, ys, axis=0)(np.arange(n, dtype=np.float64))  # (n, G, J)
-        for i, b in enumerate(group):
-            q_out[b] = np.clip(q[:, i], arm.lower_rad, arm.upper_rad)
-    q_all = np.concatenate(q_out) if B else np.empty((0, arm.n_joints))
-    p_all = np.concatenate(p_targets) if B else np.empty((0, 3))
-    R_all = np.concatenate(R_targets) if B else np.empty((0, 3, 3))
-    p_fk, _ = arm.ee_poses(q_all)
-    err_all = np.linalg.norm(p_fk - p_all, axis=-1)
+    q = np.zeros((B, H, J))
+    for n in np.unique(lengths[lengths > 0]).tolist():
+        group = np.flatnonzero(lengths == n)
+        n_knots = int(n_regular[group[0]] + extra[group[0]])
+        xs = np.concatenate([[-1.0], knot_pos[group[0], :n_knots]])
+        ys = np.concatenate([q_start[group][None], q_knots[group, :n_knots].transpose(1, 0, 2)])  # (K + 1, G, J)
+        q[group, :n] = pchip_interpolate(xs, ys, np.arange(n, dtype=np.float64)).transpose(1, 0, 2)
+    q = np.clip(q, arm.lower_rad, arm.upper_rad)
+    valid = np.arange(H)[None] < lengths[:, None]
+    q_all, p_all = q[valid], p_target[valid]
+    err_all = np.linalg.norm(arm.ee_poses(q_all)[0] - p_all, axis=-1)
     stray = np.flatnonzero(err_all > gates.max_ik_error_m / 2)
     if stray.size:
-        fix = solve_ik_batch(arm, p_all[stray], R_all[stray], q_all[stray], mode=mode,  # type: ignore[arg-type]
+        fix = solve_ik_batch(arm, p_all[stray], R_target[valid][stray], q_all[stray], mode=mode,  # type: ignore[arg-type]
                              params=BRIDGE_IK)
         q_all[stray] = fix.q_rad
         err_all[stray] = fix.pos_err_m
-    bounds = np.cumsum([0, *lengths])
-    return ([q_all[bounds[b]:bounds[b + 1]] for b in range(B)], [err_all[bounds[b]:bounds[b + 1]] for b in range(B)])
+    q[valid] = q_all
+    err = np.zeros((B, H))
+    err[valid] = err_all
+    return q, err
 
 
 def gate_reason(robot: RobotKinematics, q_start: np.ndarray, chunk: np.ndarray, ik_error_m: float, fps: int,
                 gates: ChunkGates) -> str | None:
     """The first gate a chunk fails, or None."""
-    if ik_error_m > gates.max_ik_error_m:
-        return "ik_residual"
+    return gate_reasons(robot, np.asarray(q_start)[None], np.asarray(chunk)[None], np.array([ik_error_m]), fps,
+                        gates)[0]
+
+
+def gate_reasons(robot: RobotKinematics, q_start: np.ndarray, chunks: np.ndarray, ik_error_m: np.ndarray, fps: int,
+                 gates: ChunkGates) -> list[str | None]:
+    """The first gate each chunk fails (GATE_REASONS order), or None: chunks (B, H, D) from states q_start (B, D).
+
+    ik_residual: the bridge's worst IK position error (m) is over the gate; joint_limit: a joint is out of
+    its URDF limits (1e-6 rad slack); joint_speed: a step, the first one from the state included, moves a
+    joint faster than the gate (rad/s).
+    """
+    ik = np.asarray(ik_error_m) > gates.max_ik_error_m
+    limit = np.zeros(len(chunks), dtype=bool)
     for a, arm in enumerate(robot.arms):
-        q = chunk[:, robot.joint_cols[a]]
-        if (q < arm.lower_rad - 1e-6).any() or (q > arm.upper_rad + 1e-6).any():
-            return "joint_limit"
-    path = np.vstack([q_start[None], chunk])
+        q = chunks[:, :, robot.joint_cols[a]]
+        limit |= ((q < arm.lower_rad - 1e-6) | (q > arm.upper_rad + 1e-6)).any(axis=(1, 2))
     arm_cols = np.concatenate(robot.joint_cols)
-    if np.abs(np.diff(path[:, arm_cols], axis=0)).max() * fps > gates.max_joint_speed_rad_s:
-        return "joint_speed"
-    return None
+    path = np.concatenate([q_start[:, None, arm_cols], chunks[:, :, arm_cols]], axis=1)
+    speed = np.abs(np.diff(path, axis=1)).max(axis=(1, 2)) * fps > gates.max_joint_speed_rad_s
+    return [GATE_REASONS[0] if i else GATE_REASONS[1] if lim else GATE_REASONS[2] if s else None
+            for i, lim, s in zip(ik.tolist(), limit.tolist(), speed.tolist(), strict=True)]

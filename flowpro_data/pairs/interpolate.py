@@ -171,10 +171,30 @@ def _central_velocity(p: np.ndarray, i: np.ndarray, fps: int) -> np.ndarray:
 def preferred_chunks(p_l: np.ndarray, R_l: np.ndarray, g_l: np.ndarray, m: np.ndarray, p_w: np.ndarray,
                      R_w: np.ndarray, g_w: np.ndarray, m_prime: np.ndarray, horizon: int, fps: int,
                      rule: BridgeRule) -> list[CartesianChunk]:
-    """:func:`preferred_chunk` for the states m (K,) of one tau_l, aligned to m_prime (K,), computed together.
+    """:func:`preferred_chunk` for the states m (K,) of one tau_l, aligned to m_prime (K,), computed together."""
+    c = preferred_chunk_arrays(p_l, R_l, g_l, m, p_w, R_w, g_w, m_prime, horizon, fps, rule)
+    return [CartesianChunk(c.p_world_ee[k], c.R_world_ee[k], c.g[k], int(c.transition_index[k]),
+                           int(c.bridge_frames[k])) for k in range(len(c.bridge_frames))]
 
-    The Bezier bridges, Slerps and gripper ramps of all K chunks and all arms are evaluated as arrays
-    (K, H, arms, ...); steps past a bridge take tau_w's poses after J, holding its last one.
+
+@dataclass(frozen=True)
+class CartesianChunks:
+    """K chunks as arrays: p (K, H, arms, 3) m, R (K, H, arms, 3, 3), g (K, H, arms); J and n_b (K,) int."""
+
+    p_world_ee: np.ndarray
+    R_world_ee: np.ndarray
+    g: np.ndarray
+    transition_index: np.ndarray
+    bridge_frames: np.ndarray
+
+
+def preferred_chunk_arrays(p_l: np.ndarray, R_l: np.ndarray, g_l: np.ndarray, m: np.ndarray, p_w: np.ndarray,
+                           R_w: np.ndarray, g_w: np.ndarray, m_prime: np.ndarray, horizon: int, fps: int,
+                           rule: BridgeRule) -> CartesianChunks:
+    """The chunks of :func:`preferred_chunks` as arrays (K, H, arms, ...).
+
+    The Bezier bridges, Slerps and gripper ramps of all K chunks and all arms are evaluated at once;
+    steps past a bridge take tau_w's poses after J, holding its last one.
     """
     m = np.asarray(m, dtype=np.int64)
     m_prime = np.asarray(m_prime, dtype=np.int64)
@@ -202,7 +222,49 @@ def preferred_chunks(p_l: np.ndarray, R_l: np.ndarray, g_l: np.ndarray, m: np.nd
     p = np.where(in_bridge[:, :, None, None], bezier, p_w[follow])
     R = np.where(in_bridge[:, :, None, None, None], R_bridge, R_w[follow])
     g = np.where(in_bridge[:, :, None], g_bridge, g_w[follow])
-    return [CartesianChunk(p[k], R[k], g[k], int(j[k]), int(n_b[k])) for k in range(len(m))]
+    return CartesianChunks(p, R, g, j, n_b)
+
+
+def pchip_interpolate(x: np.ndarray, y: np.ndarray, x_new: np.ndarray) -> np.ndarray:
+    """Shape-preserving piecewise cubic Hermite interpolation (PCHIP) of y (K, ...) at x (K,), evaluated at x_new.
+
+    Fritsch-Carlson slopes: at an interior point the weighted harmonic mean of the neighbouring secant
+    slopes (weights 2 h_right + h_left and h_right + 2 h_left), 0 where they differ in sign or one is 0;
+    at the ends the three-point one-sided estimate, set to 0 if its sign differs from the end secant's
+    and limited to 3x the end secant where the secants change sign; two points give the straight line.
+    This is SciPy's PchipInterpolator, vectorised over any trailing axes of y (one cubic per column)
+    without building an interpolator object per call. x must increase strictly; x_new beyond it
+    extrapolates the end cubics. Returns (len(x_new), ...).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    h = np.diff(x).reshape((-1,) + (1,) * (y.ndim - 1))  # (K - 1, 1, ...)
+    secant = np.diff(y, axis=0) / h
+    slope = np.empty_like(y)
+    if len(x) == 2:
+        slope[:] = secant[0]
+    else:
+        hl, hr, sl, sr = h[:-1], h[1:], secant[:-1], secant[1:]
+        w1, w2 = 2 * hr + hl, hr + 2 * hl
+        same = np.sign(sl) * np.sign(sr) > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slope[1:-1] = np.where(same, (w1 + w2) / (w1 / sl + w2 / sr), 0.0)
+        slope[0] = _pchip_end_slope(h[0], h[1], secant[0], secant[1])
+        slope[-1] = _pchip_end_slope(h[-1], h[-2], secant[-1], secant[-2])
+    x_new = np.asarray(x_new, dtype=np.float64)
+    k = np.clip(np.searchsorted(x, x_new, side="right") - 1, 0, len(x) - 2)
+    hk = h[k]
+    t = (x_new - x[k]).reshape(hk.shape) / hk
+    t2, t3 = t * t, t * t * t
+    return ((2 * t3 - 3 * t2 + 1) * y[k] + (t3 - 2 * t2 + t) * hk * slope[k] + (-2 * t3 + 3 * t2) * y[k + 1]
+            + (t3 - t2) * hk * slope[k + 1])
+
+
+def _pchip_end_slope(h0: np.ndarray, h1: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
+    """PCHIP's one-sided slope at an end point from the two nearest intervals (widths h, secants s)."""
+    d = ((2 * h0 + h1) * s0 - h0 * s1) / (h0 + h1)
+    d = np.where(np.sign(d) != np.sign(s0), 0.0, d)
+    return np.where((np.sign(s0) != np.sign(s1)) & (np.abs(d) > 3 * np.abs(s0)), 3 * s0, d)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
