@@ -33,9 +33,9 @@ def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
 
 
 def progress[T](iterable: Iterable[T], *, desc: str, total: int | None = None, unit: str = "it",
-             disable: bool | None = None) -> Iterator[T]:
+             disable: bool | None = None, initial: int = 0) -> Iterator[T]:
     """A tqdm bar on stderr; silent when stderr is not a terminal or FLOWPRO_NO_PROGRESS is set."""
     if disable is None:
         disable = bool(os.environ.get("FLOWPRO_NO_PROGRESS")) or not sys.stderr.isatty()
     return iter(tqdm(iterable, desc=desc, total=total, unit=unit, disable=disable, leave=False,
-                     file=sys.stderr))
+                     file=sys.stderr, initial=initial))

@@ -41,7 +41,10 @@ class FlowLossModel(Protocol):
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """Shape and size of the compact head (stored next to every checkpoint as JSON)."""
+    """Shape and size of the compact head (stored next to every checkpoint as JSON).
+
+    The action stats (``action_mean``/``action_std`` of FlowPolicy) are those of the offsets when
+    ``relative_actions`` is set: use ``normalization_stats`` of ``flowpro_data.train.data``."""
 
     state_dim: int
     action_dim: int
@@ -52,9 +55,18 @@ class PolicyConfig:
     euler_steps: int = 10
     n_execute: int = 10
     """Receding horizon: how many steps of each sampled chunk are executed before sampling again."""
+    relative_actions: bool = False
+    """Model a chunk as offsets from the current joint positions (the state's first action_dim entries,
+    which must be the same joints in the same order, as flowpro datasets have them). Absolute joint targets
+    are almost a copy of the state; their offsets are small and centred, which a small head learns far
+    faster. The chunk in and out of the policy stays absolute (dataset units) either way."""
 
     def __post_init__(self) -> None:
-        problems = [f"{k} must be >= 1, got {v}" for k, v in asdict(self).items() if int(v) < 1]
+        problems = [f"{k} must be >= 1, got {v}" for k, v in asdict(self).items()
+                    if k != "relative_actions" and int(v) < 1]
+        if self.relative_actions and self.state_dim < self.action_dim:
+            problems.append(f"relative_actions needs state_dim >= action_dim, got {self.state_dim} < "
+                            f"{self.action_dim}")
         if self.n_execute > self.horizon:
             problems.append(f"n_execute ({self.n_execute}) cannot exceed horizon ({self.horizon})")
         if self.time_features % 2:
@@ -88,16 +100,28 @@ class FlowPolicy(nn.Module):
             layers += [nn.Linear(cfg.hidden, cfg.hidden), nn.SiLU()]
         layers.append(nn.Linear(cfg.hidden, cfg.horizon * A))
         self.velocity_net = nn.Sequential(*layers)
+        self.skip = nn.Linear(cfg.horizon * A, cfg.horizon * A, bias=False)
+        """A linear path from a_t to v: the optimal velocity E[a | a_t, s] - eps holds a_t's noise almost
+        unchanged, which a hidden layer narrower than H x A could not pass through."""
 
     # ---------------------------------------------------------------------------------- normalisation
     def normalize_state(self, state: Tensor) -> Tensor:
         return (state - self.state_mean) / self.state_std
 
-    def normalize_actions(self, chunk: Tensor) -> Tensor:
-        return (chunk - self.action_mean) / self.action_std
+    def action_offset(self, state: Tensor | None) -> Tensor | float:
+        """(B, 1, A) what a chunk is measured from: the current joint positions, or zero."""
+        if not self.cfg.relative_actions:
+            return 0.0
+        if state is None:
+            raise ValueError("this policy models chunks relative to the state: pass the state")
+        return state[:, None, :self.cfg.action_dim]
 
-    def unnormalize_actions(self, chunk: Tensor) -> Tensor:
-        return chunk * self.action_std + self.action_mean
+    def normalize_actions(self, chunk: Tensor, state: Tensor | None = None) -> Tensor:
+        """Dataset-unit chunks (B, H, A) at raw states (B, S) -> the normalised space the flow lives in."""
+        return (chunk - self.action_offset(state) - self.action_mean) / self.action_std
+
+    def unnormalize_actions(self, chunk: Tensor, state: Tensor | None = None) -> Tensor:
+        return (chunk * self.action_std + self.action_mean) + self.action_offset(state)
 
     # ---------------------------------------------------------------------------------- FlowLossModel
     def encode(self, state: Tensor) -> Tensor:
@@ -106,8 +130,9 @@ class FlowPolicy(nn.Module):
 
     def velocity(self, cond: Tensor, a_t: Tensor, t: Tensor) -> Tensor:
         """v(a_t, t | s) for normalised a_t (N, H, A), t (N,), cond (N, hidden): (N, H, A)."""
-        x = torch.cat([a_t.flatten(1), time_embedding(t, self.cfg.time_features), cond], dim=-1)
-        return self.velocity_net(x).view_as(a_t)
+        flat = a_t.flatten(1)
+        x = torch.cat([flat, time_embedding(t, self.cfg.time_features), cond], dim=-1)
+        return (self.velocity_net(x) + self.skip(flat)).view_as(a_t)
 
     def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor) -> Tensor:
         """Per-sample FM losses (B, K) of normalised chunks (B, H, A) for draws t (B, K), eps (B, K, H, A)."""
@@ -129,4 +154,4 @@ class FlowPolicy(nn.Module):
         for k in range(steps):
             t = torch.full((B,), k * dt, device=state.device)
             a = a + dt * self.velocity(cond, a, t)
-        return self.unnormalize_actions(a)
+        return self.unnormalize_actions(a, state)

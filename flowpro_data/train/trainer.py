@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -20,7 +21,16 @@ from torch import Tensor
 from flowpro_data.console import progress
 from flowpro_data.errors import FlowproError
 from flowpro_data.pairs.mixing import BUFFERS, BatchMixSampler, MixSchedule
-from flowpro_data.train.objective import METHODS, LossWeights, TupleBatch, method_loss, reference_losses
+from flowpro_data.train.checkpoint import load_train_state, save_train_state
+from flowpro_data.train.distributed import Dist
+from flowpro_data.train.objective import (
+    METHODS,
+    PREFERENCE_METHODS,
+    LossWeights,
+    TupleBatch,
+    method_loss,
+    reference_losses,
+)
 from flowpro_data.train.policy import FlowPolicy
 
 
@@ -90,27 +100,43 @@ class RoundResult:
     losses: list[float]
     r_w: list[float]
     r_l: list[float]
+    seconds: float = 0.0
+    tuples_per_s: float = 0.0
+
+
+def _snapshot(policy: FlowPolicy) -> dict[str, Tensor]:
+    return {k: v.detach().clone() for k, v in policy.state_dict().items()}
 
 
 def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mapping[str, TupleSet], round_k: int,
-                cfg: TrainConfig, schedule: MixSchedule | None = None, metrics_path: Path | None = None
-                ) -> RoundResult:
-    """Optimise ``policy`` for cfg.steps steps on batch-mixed tuples of ``buffers`` (BUFFERS names)."""
+                cfg: TrainConfig, schedule: MixSchedule | None = None, metrics_path: Path | None = None,
+                state_dir: Path | None = None, save_every: int = 250, dist: Dist | None = None) -> RoundResult:
+    """Optimise ``policy`` for cfg.steps steps on batch-mixed tuples of ``buffers`` (BUFFERS names).
+
+    ``state_dir``: where the training state is saved every ``save_every`` steps and at the end; when it
+    already holds a state, training resumes from it exactly (weights, optimiser, sampler, RNG, history).
+    ``dist``: this process's rank under a data-parallel launcher (see ``distributed``).
+    """
+    dist = dist or Dist()
     unknown = sorted(set(buffers) - set(BUFFERS))
     if unknown:
         raise ValueError(f"unknown buffer(s) {unknown}; valid: {', '.join(BUFFERS)}")
-    if cfg.method in ("dpo", "dpo_sft", "pro", "rpro") and reference is None:
+    if cfg.method in PREFERENCE_METHODS and reference is None:
         raise ValueError(f"method {cfg.method} needs a reference policy")
+    if cfg.batch_size % dist.world:
+        raise ValueError(f"batch_size {cfg.batch_size} must be a multiple of the {dist.world} processes")
     order = [b for b in BUFFERS if b in buffers and len(buffers[b])]
+    if not order:
+        raise ValueError("no training tuples: every buffer is empty")
     data = TupleSet(*(torch.cat([getattr(buffers[b], f) for b in order]) for f in ("state", "chosen", "rejected",
                                                                                      "identical")))
     g = torch.Generator().manual_seed(cfg.seed)
     N, H, A = data.chosen.shape
     t = torch.rand(N, cfg.k_draws, generator=g)
     eps = torch.randn(N, cfg.k_draws, H, A, generator=g)
-    chosen_n = policy.normalize_actions(data.chosen)
-    rejected_n = policy.normalize_actions(data.rejected)
-    if reference is not None:
+    chosen_n = policy.normalize_actions(data.chosen, data.state)
+    rejected_n = policy.normalize_actions(data.rejected, data.state)
+    if reference is not None and cfg.method in PREFERENCE_METHODS:
         ref_w, ref_l = reference_losses(reference, data.state, chosen_n, rejected_n, data.identical, t, eps)
     else:
         ref_w = ref_l = torch.zeros(N)
@@ -118,12 +144,31 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
                               schedule=schedule, seed=cfg.seed)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     result = RoundResult([], [], [])
-    good = {k: v.detach().clone() for k, v in policy.state_dict().items()}
-    metrics = open(metrics_path, "a") if metrics_path is not None else None  # noqa: SIM115
+    first_step = 0
+    if state_dir is not None:
+        saved = load_train_state(state_dir, policy, opt)
+        if saved is not None:
+            if saved["config"] != json.loads(config_json(cfg)):
+                raise FlowproError(f"{state_dir} holds the state of a run with other settings; remove it to start "
+                                   "over, or resume with the same settings")
+            sampler.load_state_dict(saved["sampler"])
+            first_step = int(saved["step"])
+            result = RoundResult(saved["losses"], saved["r_w"], saved["r_l"])
+    good = _snapshot(policy)
+
+    def save(step: int) -> None:
+        if state_dir is not None and dist.is_main:
+            save_train_state(state_dir, policy, opt, {"step": step, "sampler": sampler.state_dict(),
+                                                      "config": json.loads(config_json(cfg)),
+                                                      "losses": result.losses, "r_w": result.r_w, "r_l": result.r_l})
+
+    metrics = open(metrics_path, "a") if metrics_path is not None and dist.is_main else None  # noqa: SIM115
+    t_start = time.perf_counter()
     try:
-        for step, idx in enumerate(progress(sampler, desc=f"round {round_k} {cfg.method}", total=cfg.steps,
-                                            unit="step")):
-            ix = torch.as_tensor(idx)
+        steps = progress(sampler, desc=f"round {round_k} {cfg.method}", total=cfg.steps, unit="step",
+                         initial=first_step, disable=None if dist.is_main else True)
+        for step, idx in enumerate(steps, start=first_step):
+            ix = torch.as_tensor(dist.shard(idx))
             batch = TupleBatch(data.state[ix], chosen_n[ix], rejected_n[ix], data.identical[ix], t[ix], eps[ix],
                                ref_w[ix], ref_l[ix])
             for group in opt.param_groups:
@@ -131,29 +176,36 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
             out = method_loss(policy, batch, cfg.method, cfg.weights)
             opt.zero_grad(set_to_none=True)
             out.loss.backward()
+            dist.average_gradients(policy.parameters())
             grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
-            if not (torch.isfinite(out.loss) and torch.isfinite(grad_norm)):
+            loss = float(out.loss.detach())
+            if not (math.isfinite(loss) and torch.isfinite(grad_norm)):
                 policy.load_state_dict(good)
                 raise TrainingDivergedError(f"round {round_k}, {cfg.method}: the loss or gradient became "
-                                            f"{float(out.loss)} / {float(grad_norm)} at step {step}; the policy "
-                                            "keeps the weights of the last good step")
+                                            f"{loss} / {float(grad_norm)} at step {step}; the policy keeps the "
+                                            f"weights of step {max(step - step % 50, 0)} (the last good ones)")
             opt.step()
             if step % 50 == 0:
-                good = {k: v.detach().clone() for k, v in policy.state_dict().items()}
-            result.losses.append(float(out.loss))
+                good = _snapshot(policy)
+            result.losses.append(loss)
             pref = ~batch.identical
-            if out.r_w is not None and bool(pref.any()):
-                result.r_w.append(float(out.r_w[pref].mean()))
-                result.r_l.append(float(out.r_l[pref].mean()))  # type: ignore[index]
+            record = {"round": round_k, "step": step, "method": cfg.method, "loss": loss,
+                      "l_w": float(out.l_w.detach().mean()), "lr": lr_at(step, cfg), "grad_norm": float(grad_norm)}
+            if out.r_w is not None and out.r_l is not None and bool(pref.any()):
+                result.r_w.append(float(out.r_w.detach()[pref].mean()))
+                result.r_l.append(float(out.r_l.detach()[pref].mean()))
+                record |= {"r_w": result.r_w[-1], "r_l": result.r_l[-1]}
             if metrics is not None:
-                record = {"round": round_k, "step": step, "method": cfg.method, "loss": result.losses[-1],
-                          "l_w": float(out.l_w.mean()), "lr": lr_at(step, cfg), "grad_norm": float(grad_norm)}
-                if out.r_w is not None and bool(pref.any()):
-                    record |= {"r_w": result.r_w[-1], "r_l": result.r_l[-1]}
                 metrics.write(json.dumps(record) + "\n")
+            if save_every and (step + 1) % save_every == 0 and step + 1 < cfg.steps:
+                save(step + 1)
     finally:
         if metrics is not None:
             metrics.close()
+    save(cfg.steps)
+    result.seconds = time.perf_counter() - t_start
+    done = cfg.steps - first_step
+    result.tuples_per_s = done * cfg.batch_size / result.seconds if result.seconds > 0 else 0.0
     return result
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from flowpro_data.errors import FlowproError
 from flowpro_data.pairs.mixing import MixSchedule
 from flowpro_data.train.objective import LossWeights
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
@@ -84,3 +85,46 @@ def test_divergence_stops_with_a_clear_message_and_keeps_good_weights() -> None:
         train_round(policy, None, {"sft": bad}, 0, TrainConfig(method="sft", steps=50, batch_size=64),
                     schedule=MixSchedule(first_round={"sft": 1.0}))
     assert all(torch.isfinite(p).all() for p in policy.parameters())
+
+
+def test_interrupted_training_resumes_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run killed after its step-20 save and resumed ends with the very weights of an uninterrupted run."""
+    cfg = TrainConfig(method="rpro", steps=40, batch_size=20, lr=1e-3, lr_final=3e-4, warmup_steps=5)
+    buffers = {"current": toy_tuples(64, 5, False), "sft": toy_tuples(64, 6, True)}
+    torch.manual_seed(1)
+    ref = FlowPolicy(CFG).requires_grad_(False)
+    torch.manual_seed(2)
+    straight = FlowPolicy(CFG)
+    resumed = copy.deepcopy(straight)
+    full = train_round(straight, ref, buffers, 1, cfg, state_dir=tmp_path / "a", save_every=10)
+
+    from flowpro_data.train import trainer
+
+    calls = {"n": 0}
+    real_loss = trainer.method_loss
+
+    def crash_at_step_25(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 26:
+            raise KeyboardInterrupt("simulated kill")
+        return real_loss(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "method_loss", crash_at_step_25)
+    with pytest.raises(KeyboardInterrupt):
+        train_round(resumed, ref, buffers, 1, cfg, state_dir=tmp_path / "b", save_every=10)
+    monkeypatch.setattr(trainer, "method_loss", real_loss)
+    torch.manual_seed(99)
+    fresh = FlowPolicy(CFG)  # a new process: other initial weights, other global RNG state
+    again = train_round(fresh, ref, buffers, 1, cfg, state_dir=tmp_path / "b", save_every=10)
+    assert torch.equal(flat_params(fresh), flat_params(straight))
+    assert again.losses == full.losses and again.r_w == full.r_w
+
+
+def test_resume_refuses_a_state_with_other_settings(tmp_path: Path) -> None:
+    buffers = {"sft": toy_tuples(64, 7, True)}
+    sched = MixSchedule(first_round={"sft": 1.0})
+    train_round(FlowPolicy(CFG), None, buffers, 0, TrainConfig(method="sft", steps=5, batch_size=8), schedule=sched,
+                state_dir=tmp_path / "s")
+    with pytest.raises(FlowproError, match="holds the state of a run with other settings"):
+        train_round(FlowPolicy(CFG), None, buffers, 0, TrainConfig(method="sft", steps=5, batch_size=16),
+                    schedule=sched, state_dir=tmp_path / "s")

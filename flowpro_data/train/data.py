@@ -1,0 +1,201 @@
+"""Training tuples from files: contract-3 pair tables and contract-2 frames -> ``TupleSet`` buffers.
+
+The pairs table stores only (episode_index, frame_index) for a tuple's state, so observations are never
+copied; the policy's input is read back from the dataset the row points at: ``observation.state``
+followed by ``observation.environment_state`` when the dataset has it (the simulator's cube pose, lerobot's
+key for object state). Rows with source "sft" point into the SFT dataset whose root the table's key-value
+metadata records.
+
+Buffers follow the batch-mix schedule (``pairs.mixing.BUFFERS``): ``current`` = this round's rollback and
+correction tuples, ``earlier`` = those of every earlier round, ``sft`` = the demonstrations.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from flowpro_data.errors import DatasetError
+from flowpro_data.keys import ACTION, OBS_ENV_STATE, OBS_STATE
+from flowpro_data.pairs.build import pairs_path
+from flowpro_data.pairs.chunks import held_slice
+from flowpro_data.train.trainer import TupleSet
+
+SFT_ROOT_KEY = b"flowpro.sft_root"
+
+
+@dataclass(frozen=True)
+class PolicyFrames:
+    """Every frame of one dataset as the policy sees it, sorted by (episode_index, frame_index)."""
+
+    root: Path
+    fps: int
+    state_names: tuple[str, ...]
+    """observation.state's names, then observation.environment_state's."""
+    action_names: tuple[str, ...]
+    state: np.ndarray  # (N, S) float32: policy input
+    action: np.ndarray  # (N, A) float32
+    episode_start: dict[int, int]
+    episode_length: dict[int, int]
+
+    def row_of(self, episode_index: np.ndarray, frame_index: np.ndarray, what: str) -> np.ndarray:
+        """Row numbers of (episode, frame) pairs; a DatasetError names the first reference that is not there."""
+        rows = np.empty(len(episode_index), dtype=np.int64)
+        for i, (ep, fr) in enumerate(zip(episode_index.tolist(), frame_index.tolist(), strict=True)):
+            n = self.episode_length.get(ep)
+            if n is None or not 0 <= fr < n:
+                raise DatasetError(f"{what}: row {i} points at episode {ep}, frame {fr}, which {self.root} does "
+                                   "not have (was the dataset rebuilt after the pairs?)")
+            rows[i] = self.episode_start[ep] + fr
+        return rows
+
+
+def read_policy_frames(root: Path) -> PolicyFrames:
+    """Load state (+ environment state) and action columns of a dataset (no video is read)."""
+    info_path = root / "meta" / "info.json"
+    if not info_path.exists():
+        raise DatasetError(f"{root} is not a LeRobot dataset: {info_path} is missing")
+    info = json.loads(info_path.read_text())
+    feats = info["features"]
+    missing = [k for k in (OBS_STATE, ACTION) if k not in feats]
+    if missing:
+        raise DatasetError(f"{root} has no {', '.join(missing)} feature (it has {', '.join(sorted(feats))})")
+    keys = [OBS_STATE] + ([OBS_ENV_STATE] if OBS_ENV_STATE in feats else [])
+    files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise DatasetError(f"{root} has no data/chunk-*/file-*.parquet files")
+    table = pa.concat_tables([pq.read_table(f, columns=["episode_index", "frame_index", *keys, ACTION])
+                              for f in files])
+    order = np.lexsort((table["frame_index"].to_numpy(), table["episode_index"].to_numpy()))
+    table = table.take(pa.array(order))
+    ep = table["episode_index"].to_numpy()
+    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
+    lengths = np.diff(np.r_[starts, len(ep)])
+
+    def mat(name: str) -> np.ndarray:
+        col = table[name].combine_chunks()
+        return np.asarray(col.flatten().to_numpy(zero_copy_only=False), dtype=np.float32).reshape(len(col), -1)
+
+    names = tuple(n for k in keys for n in (feats[k].get("names") or [f"{k}.{i}" for i in range(feats[k]["shape"][0])]))
+    return PolicyFrames(root=root, fps=int(info["fps"]), state_names=names,
+                        action_names=tuple(feats[ACTION]["names"]),
+                        state=np.concatenate([mat(k) for k in keys], axis=1), action=mat(ACTION),
+                        episode_start={int(ep[s]): int(s) for s in starts},
+                        episode_length={int(ep[s]): int(n) for s, n in zip(starts, lengths, strict=True)})
+
+
+def demonstration_tuples(frames: PolicyFrames, horizon: int, stride: int = 1) -> TupleSet:
+    """Identical tuples for every ``stride``-th frame: chosen = rejected = the next H actions (last one held
+    past the episode's end, the rule flowpro-build-pairs uses for SFT rows)."""
+    rows, chunks = [], []
+    for ep, start in frames.episode_start.items():
+        n = frames.episode_length[ep]
+        for f in range(0, n, stride):
+            rows.append(start + f)
+            chunks.append(held_slice(frames.action, start + f, start + n - 1, horizon))
+    if not rows:
+        raise DatasetError(f"{frames.root} has no frames")
+    chunk = torch.from_numpy(np.stack(chunks))
+    return TupleSet(torch.from_numpy(frames.state[np.asarray(rows)]), chunk, chunk.clone(),
+                    torch.ones(len(rows), dtype=torch.bool))
+
+
+def _chunks(column: pa.ChunkedArray, horizon: int, action_dim: int) -> np.ndarray:
+    flat = column.combine_chunks().flatten().flatten().to_numpy(zero_copy_only=False)
+    return np.array(flat, dtype=np.float32).reshape(len(column), horizon, action_dim)
+
+
+def table_tuples(table: pa.Table, frames: PolicyFrames, what: str) -> TupleSet:
+    """The tuples of (a selection of) a pairs table, states looked up in ``frames``."""
+    horizon = len(table["chosen"][0].as_py())
+    A = len(frames.action_names)
+    rows = frames.row_of(table["episode_index"].to_numpy(), table["frame_index"].to_numpy(), what)
+    kind = table["kind"].to_numpy(zero_copy_only=False)
+    return TupleSet(torch.from_numpy(frames.state[rows]), torch.from_numpy(_chunks(table["chosen"], horizon, A)),
+                    torch.from_numpy(_chunks(table["rejected"], horizon, A)),
+                    torch.from_numpy(kind == "identical"))
+
+
+def _filter(table: pa.Table, column: str, values: tuple[str, ...], keep: bool) -> pa.Table:
+    mask = np.isin(table[column].to_numpy(zero_copy_only=False), values)
+    return table.filter(pa.array(mask if keep else ~mask))
+
+
+def read_pairs(dataset: Path, round_k: int) -> pa.Table:
+    path = pairs_path(dataset, round_k)
+    if not path.exists():
+        have = sorted(p.name for p in (dataset / "pairs").glob("round-*.parquet")) if (dataset / "pairs").is_dir() \
+            else []
+        raise DatasetError(f"{path} does not exist; {dataset} has pairs: {', '.join(have) or 'none'} "
+                           f"(build them with: flowpro-build-pairs {dataset} --round {round_k})")
+    return pq.read_table(path)
+
+
+def round_buffers(dataset: Path | None, round_k: int, *, earlier: Sequence[tuple[Path, int]] | None = None,
+                  corrections_only: bool = False, sft_frames: PolicyFrames | None = None) -> dict[str, TupleSet]:
+    """The current / earlier / sft buffers for round ``round_k`` of ``dataset``'s pairs.
+
+    ``dataset`` None: a round without new pairs (only ``earlier``). ``earlier`` lists the (dataset, round)
+    pair tables of earlier rounds; by default every round < k that ``dataset`` itself holds (one dataset that
+    grows round by round). ``corrections_only`` keeps only
+    identical tuples (what DAgger trains on: the operator's corrections and the demonstrations, never the
+    synthetic chunks).
+    """
+    if earlier is None:
+        earlier = [] if dataset is None else [(dataset, k) for k in range(1, round_k)
+                                              if pairs_path(dataset, k).exists()]
+    interventions = ("rollback", "correction")
+    sets: dict[str, list[TupleSet]] = {"current": [], "earlier": [], "sft": []}
+    frames_of: dict[Path, PolicyFrames] = {}
+
+    def add(buffer: str, root: Path, table: pa.Table, what: str) -> None:
+        if corrections_only:
+            table = _filter(table, "kind", ("identical",), True)
+        if table.num_rows:
+            if root not in frames_of:
+                frames_of[root] = read_policy_frames(root)
+            sets[buffer].append(table_tuples(table, frames_of[root], what))
+
+    for root, k in earlier:
+        add("earlier", root, _filter(read_pairs(root, k), "source", interventions, True), str(pairs_path(root, k)))
+    if dataset is None:
+        return {k: concat_tuples(v) for k, v in sets.items() if v}
+    current = read_pairs(dataset, round_k)
+    sft_root = (current.schema.metadata or {}).get(SFT_ROOT_KEY, b"").decode()
+    add("current", dataset, _filter(current, "source", interventions, True), str(pairs_path(dataset, round_k)))
+    sft_rows = _filter(current, "source", ("sft",), True)
+    if sft_rows.num_rows:
+        if sft_frames is None and not sft_root:
+            raise DatasetError(f"{pairs_path(dataset, round_k)} has SFT rows but no flowpro.sft_root metadata")
+        if sft_frames is not None:
+            frames_of[Path(sft_root or sft_frames.root)] = sft_frames
+        add("sft", Path(sft_root) if sft_root else sft_frames.root, sft_rows,  # type: ignore[union-attr]
+            f"{pairs_path(dataset, round_k)} (sft rows)")
+    out = {k: concat_tuples(v) for k, v in sets.items() if v}
+    widths = {k: v.state.shape[1] for k, v in out.items()}
+    if len(set(widths.values())) > 1:
+        raise DatasetError(f"the pairs of round {round_k} mix datasets with different policy inputs: {widths} "
+                           "(one has observation.environment_state and the other not?)")
+    return out
+
+
+def concat_tuples(sets: Sequence[TupleSet]) -> TupleSet:
+    return TupleSet(*(torch.cat([getattr(s, f) for s in sets]) for f in ("state", "chosen", "rejected", "identical")))
+
+
+def normalization_stats(tuples: TupleSet, relative_actions: bool) -> dict[str, torch.Tensor]:
+    """Mean and std of the policy input and of the chunk entries (offsets from the state's joints when
+    ``relative_actions``), per action dimension: what FlowPolicy normalises with."""
+    A = tuples.chosen.shape[-1]
+    chunk = tuples.chosen - tuples.state[:, None, :A] if relative_actions else tuples.chosen
+    flat = chunk.reshape(-1, A).double()
+    state = tuples.state.double()
+    return {"state_mean": state.mean(0), "state_std": state.std(0), "action_mean": flat.mean(0),
+            "action_std": flat.std(0)}

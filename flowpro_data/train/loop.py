@@ -1,0 +1,348 @@
+"""Round-based fine-tuning in the simulator: SFT on demonstrations, then K rounds of roll out -> ingest ->
+build pairs -> train -> evaluate (the paper's protocol; RESEARCH.md, FlowPRO / RPRO).
+
+Directory layout under ``out`` (every stage writes files and is skipped when its output exists, so an
+interrupted run resumes where it stopped; training itself resumes mid-round from its saved state)::
+
+    round-000/logs/*.mcap        expert demonstrations (scripted operator, whole episodes)
+    round-000/dataset/           their LeRobot dataset: the SFT data
+    round-000/checkpoint/        the SFT policy (the reference of every later round by default)
+    round-00K/logs/*.mcap        the round-(K-1) policy rolled out, the operator intervening on failures
+    round-00K/dataset/           ingested, with pairs/round-00K.parquet built from it (+ SFT rows)
+    round-00K/train_state/       optimiser/sampler/RNG state while the round trains
+    round-00K/checkpoint/        the policy after round K
+    round-00K/eval.json          success rate and completion time, in- and out-of-distribution
+    metrics.jsonl, rewards.png, summary.json
+
+The same data budget holds for every method: the same number of demonstrations, rollout episodes per
+round, training steps and batch size. Methods differ only in the loss and, for DAgger, in using only the
+identical tuples (the operator's corrections and the demonstrations, not the synthetic chunks).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import logging
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import torch
+
+from flowpro_data.errors import DatasetError, FlowproError, UsageError
+from flowpro_data.recipe import Recipe, load_recipe
+from flowpro_data.train.checkpoint import load_checkpoint, save_checkpoint
+from flowpro_data.train.data import demonstration_tuples, normalization_stats, read_policy_frames, round_buffers
+from flowpro_data.train.distributed import Dist
+from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS, LossWeights
+from flowpro_data.train.policy import FlowPolicy, PolicyConfig
+from flowpro_data.train.rollout import ChunkPolicy, EvalResult, evaluate
+from flowpro_data.train.trainer import TrainConfig, TupleSet, train_round
+
+log = logging.getLogger(__name__)
+
+Reference = Literal["sft", "previous"]
+SESSION_EPISODES = 10
+"""Episodes per recorded session file."""
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Settings of ``flowpro-train`` in simulator mode (defaults: a CPU-sized version of the paper's protocol)."""
+
+    out: Path
+    """Run directory (see module docstring)."""
+    method: str = "rpro"
+    rounds: int = 3
+    seed: int = 0
+    recipe: str | Path = "sim_bimanual"
+    expert_episodes: int = 40
+    """Demonstrations for round 0 (SFT data)."""
+    rollout_episodes: int = 20
+    """Policy rollouts per round, with the scripted operator intervening (the data budget per round)."""
+    eval_episodes: int = 20
+    """Evaluation episodes per split (in- and out-of-distribution) after every round."""
+    sft_steps: int = 4000
+    round_steps: int = 1000
+    batch_size: int = 64
+    sft_lr: float = 1e-3
+    lr: float = 3e-4
+    """Fine-tuning lr (cosine-decayed to lr / 4 after warm-up, as the paper's 1e-5 -> 2.5e-6)."""
+    warmup_steps: int = 100
+    k_draws: int = 4
+    beta: float = 10.0
+    lambda_pro: float = 1.0
+    lambda_sft: float = 1.0
+    stride: int = 1
+    """Pair every stride-th state (flowpro-build-pairs --stride)."""
+    reference: Reference = "sft"
+    """The frozen reference of preference rounds: the SFT checkpoint, or the previous round's policy."""
+    hidden: int = 256
+    depth: int = 3
+    n_execute: int = 10
+    time_limit_s: float = 25.0
+    init: Path | None = None
+    """Start from this SFT checkpoint instead of training round 0 (with ``sft_dataset``): lets methods share
+    one round 0 per seed."""
+    sft_dataset: Path | None = None
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.method not in METHODS:
+            problems.append(f"method {self.method!r} (valid: {', '.join(METHODS)})")
+        if self.reference not in ("sft", "previous"):
+            problems.append(f"reference {self.reference!r} (valid: sft, previous)")
+        for name in ("rounds", "expert_episodes", "rollout_episodes", "sft_steps", "round_steps", "batch_size",
+                     "stride", "k_draws"):
+            if getattr(self, name) < (0 if name == "rounds" else 1):
+                problems.append(f"{name} must be >= {0 if name == 'rounds' else 1}, got {getattr(self, name)}")
+        if self.eval_episodes < 0:
+            problems.append(f"eval_episodes must be >= 0, got {self.eval_episodes}")
+        if (self.init is None) != (self.sft_dataset is None):
+            problems.append("init and sft_dataset go together (the SFT checkpoint and the data it was trained on)")
+        if problems:
+            raise UsageError("flowpro-train: " + "; ".join(problems))
+
+    def train_config(self, round_k: int) -> TrainConfig:
+        sft = round_k == 0
+        lr = self.sft_lr if sft else self.lr
+        return TrainConfig(method="sft" if sft else self.method, steps=self.sft_steps if sft else self.round_steps,
+                           batch_size=self.batch_size, lr=lr, lr_final=lr / 4, warmup_steps=self.warmup_steps,
+                           k_draws=self.k_draws, seed=self.seed * 1000 + round_k,
+                           weights=LossWeights(self.beta, self.lambda_pro, self.lambda_sft))
+
+
+@dataclass
+class RoundRecord:
+    round: int
+    method: str
+    evals: list[dict[str, object]] = field(default_factory=list)
+    tuples: dict[str, int] = field(default_factory=dict)
+    interventions: int = 0
+    rollout_successes: int = 0
+    train_seconds: float = 0.0
+    tuples_per_s: float = 0.0
+    note: str = ""
+
+
+def round_dir(out: Path, k: int) -> Path:
+    return out / f"round-{k:03d}"
+
+
+def sim_recipe(recipe: str | Path | Recipe) -> Recipe:
+    """The recipe as the training loop records with it: no cameras (the state policy does not use them, and
+    rendering is most of the simulator's cost)."""
+    r = recipe if isinstance(recipe, Recipe) else load_recipe(recipe)
+    return dataclasses.replace(r, cameras={})
+
+
+def new_policy(cfg: LoopConfig, sft: TupleSet) -> FlowPolicy:
+    torch.manual_seed(cfg.seed)
+    pcfg = PolicyConfig(state_dim=sft.state.shape[1], action_dim=sft.chosen.shape[2], horizon=sft.chosen.shape[1],
+                        hidden=cfg.hidden, depth=cfg.depth, n_execute=cfg.n_execute, relative_actions=True)
+    return FlowPolicy(pcfg, **normalization_stats(sft, relative_actions=True))
+
+
+def record(path_dir: Path, recipe: Recipe, *, mode: str, episodes: int, seed: int, time_limit_s: float,
+           policy: ChunkPolicy | None = None) -> tuple[int, int]:
+    """Record ``episodes`` in session files of SESSION_EPISODES; returns (successes, interventions)."""
+    from flowpro_data.sim import SimConfig, record_session
+
+    successes = interventions = 0
+    for s, start in enumerate(range(0, episodes, SESSION_EPISODES)):
+        path = path_dir / f"session-{s:03d}.mcap"
+        n = min(SESSION_EPISODES, episodes - start)
+        summary = record_session(path, SimConfig(seed=seed * 100 + s, episodes=n, mode=mode,  # type: ignore[arg-type]
+                                                 cameras=(), recipe=recipe, time_limit_s=time_limit_s), policy=policy)
+        successes += summary.successes
+        interventions += summary.interventions
+    return successes, interventions
+
+
+def ingest(logs: Path, out: Path, recipe: Recipe, workers: int) -> None:
+    from flowpro_data.ingest.run import IngestConfig, run_ingest
+
+    report = run_ingest(IngestConfig(inputs=(str(logs),), out=out, recipe=recipe, workers=workers,
+                                     report=out.with_name(out.name + ".ingest-report.json")))
+    if report.exit_code != 0:
+        raise DatasetError(f"ingesting {logs} failed or was partial; see {out.with_name(out.name)}"
+                           ".ingest-report.json\n" + report.summary())
+
+
+class SimLoop:
+    """Runs the rounds of one method and seed (see module docstring)."""
+
+    def __init__(self, cfg: LoopConfig, echo: Callable[[str], None] = print) -> None:
+        self.cfg = cfg
+        self.echo = echo
+        self.recipe = sim_recipe(cfg.recipe)
+        from flowpro_data.sim.physics import BimanualSim
+
+        self.sim = BimanualSim(self.recipe)
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        self.records: list[RoundRecord] = []
+
+    # ------------------------------------------------------------------------------------------ round 0
+    def sft_dataset(self) -> Path:
+        if self.cfg.sft_dataset is not None:
+            return self.cfg.sft_dataset
+        d = round_dir(self.cfg.out, 0)
+        if not (d / "dataset" / "meta" / "info.json").exists():
+            if not (d / "logs").is_dir() or len(list((d / "logs").glob("*.mcap"))) * SESSION_EPISODES < \
+                    self.cfg.expert_episodes:
+                self.echo(f"round 0: recording {self.cfg.expert_episodes} expert demonstrations")
+                record(d / "logs", self.recipe, mode="expert", episodes=self.cfg.expert_episodes,
+                       seed=self.cfg.seed * 10 + 1, time_limit_s=self.cfg.time_limit_s)
+            ingest(d / "logs", d / "dataset", self.recipe, self.cfg.workers)
+        return d / "dataset"
+
+    def round0(self) -> Path:
+        """The SFT checkpoint (trained here unless ``init`` gives one)."""
+        if self.cfg.init is not None:
+            return self.cfg.init
+        d = round_dir(self.cfg.out, 0)
+        ckpt = d / "checkpoint"
+        rec = RoundRecord(0, "sft")
+        if not ckpt.exists():
+            frames = read_policy_frames(self.sft_dataset())
+            sft = demonstration_tuples(frames, self.recipe.chunk_horizon)
+            policy = new_policy(self.cfg, sft)
+            self.echo(f"round 0: SFT on {len(sft)} demonstration frames, {self.cfg.sft_steps} steps")
+            res = train_round(policy, None, {"sft": sft}, 0, self.cfg.train_config(0),
+                              metrics_path=self.cfg.out / "metrics.jsonl", state_dir=d / "train_state")
+            save_checkpoint(policy, ckpt, {"round": 0, "method": "sft", "config": _jsonable(self.cfg)})
+            rec.train_seconds, rec.tuples_per_s, rec.tuples = res.seconds, res.tuples_per_s, {"sft": len(sft)}
+        rec.evals = self.evaluate(0, ckpt)
+        self.records.append(rec)
+        return ckpt
+
+    # ------------------------------------------------------------------------------------------ rounds
+    def run_round(self, k: int, previous: Path, sft_ckpt: Path) -> Path:
+        cfg, d = self.cfg, round_dir(self.cfg.out, k)
+        ckpt = d / "checkpoint"
+        rec = RoundRecord(k, cfg.method)
+        if not ckpt.exists():
+            policy, _ = load_checkpoint(previous)
+            if not (d / "dataset" / "meta" / "info.json").exists():
+                self.echo(f"round {k}: rolling out the round-{k - 1} policy for {cfg.rollout_episodes} episodes")
+                rec.rollout_successes, rec.interventions = record(
+                    d / "logs", self.recipe, mode="rollout", episodes=cfg.rollout_episodes,
+                    seed=cfg.seed * 10 + 2 + k, time_limit_s=cfg.time_limit_s,
+                    policy=ChunkPolicy(policy, self.recipe.fps, self.sim.params.control_hz, seed=cfg.seed * 10 + k))
+                ingest(d / "logs", d / "dataset", self.recipe, cfg.workers)
+            buffers = self.buffers(k, d / "dataset")
+            rec.tuples = {b: len(v) for b, v in buffers.items()}
+            reference = None
+            if cfg.method in PREFERENCE_METHODS:
+                reference, _ = load_checkpoint(sft_ckpt if cfg.reference == "sft" else previous)
+                reference.requires_grad_(False).eval()
+            self.echo(f"round {k}: {cfg.method} on {', '.join(f'{b} {n}' for b, n in rec.tuples.items())} tuples")
+            res = train_round(policy, reference, buffers, k, cfg.train_config(k),
+                              metrics_path=cfg.out / "metrics.jsonl", state_dir=d / "train_state")
+            rec.train_seconds, rec.tuples_per_s = res.seconds, res.tuples_per_s
+            save_checkpoint(policy, ckpt, {"round": k, "method": cfg.method, "config": _jsonable(cfg)})
+        rec.evals = self.evaluate(k, ckpt)
+        self.records.append(rec)
+        return ckpt
+
+    def buffers(self, k: int, dataset: Path) -> dict[str, TupleSet]:
+        from flowpro_data.pairs.build import BuildConfig, build_pairs, pairs_path
+
+        earlier = [(round_dir(self.cfg.out, j) / "dataset", j) for j in range(1, k)
+                   if pairs_path(round_dir(self.cfg.out, j) / "dataset", j).exists()]
+        sft_root = self.sft_dataset()
+        dagger = self.cfg.method == "dagger"
+        if not pairs_path(dataset, k).exists():
+            try:
+                build_pairs(BuildConfig(dataset=dataset, round=k, recipe=self.recipe, sft=sft_root,
+                                        stride=self.cfg.stride, workers=self.cfg.workers))
+            except DatasetError as exc:
+                if "no interventions" not in str(exc):
+                    raise
+                self.echo(f"round {k}: the operator did not intervene; training on earlier rounds and SFT data")
+                out = round_buffers(None, k, earlier=earlier, corrections_only=dagger)
+                out["sft"] = demonstration_tuples(read_policy_frames(sft_root), self.recipe.chunk_horizon,
+                                                  self.cfg.stride)
+                return out
+        return round_buffers(dataset, k, earlier=earlier, corrections_only=dagger)
+
+    # ------------------------------------------------------------------------------------------ eval
+    def evaluate(self, k: int, ckpt: Path) -> list[dict[str, object]]:
+        path = round_dir(self.cfg.out, k) / "eval.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        if self.cfg.eval_episodes == 0:
+            return []
+        policy, _ = load_checkpoint(ckpt)
+        results: list[EvalResult] = []
+        for ood in (False, True):
+            chunker = ChunkPolicy(policy, self.recipe.fps, self.sim.params.control_hz, seed=self.cfg.seed)
+            results.append(evaluate(self.sim, chunker, self.cfg.eval_episodes, ood=ood, seed=10_000 + self.cfg.seed,
+                                    time_limit_s=self.cfg.time_limit_s))
+        evals = [r.as_dict() for r in results]
+        path.write_text(json.dumps(evals, indent=1))
+        self.echo(f"round {k}: success " + ", ".join(f"{r.split} {r.successes}/{r.n}" for r in results))
+        return evals
+
+    def run(self) -> list[RoundRecord]:
+        sft_ckpt = self.round0()
+        previous = sft_ckpt
+        for k in range(1, self.cfg.rounds + 1):
+            previous = self.run_round(k, previous, sft_ckpt)
+        (self.cfg.out / "summary.json").write_text(json.dumps([asdict(r) for r in self.records], indent=1))
+        return self.records
+
+
+def _jsonable(cfg: LoopConfig) -> dict[str, object]:
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
+
+
+def offline_round(dataset: Path, round_k: int, init: Path, out: Path, tcfg: TrainConfig, *,
+                  reference: Path | None = None, sft: Path | None = None, dist: Dist | None = None,
+                  echo: Callable[[str], None] = print) -> tuple[Path, dict[str, int]]:
+    """Fine-tune ``init`` on round ``round_k`` of an existing dataset's pairs (real-robot data): the
+    ``--dataset D --pairs-round K --init CKPT`` mode. Returns the new checkpoint and the buffer sizes."""
+    dist = dist or Dist()
+    policy, meta = load_checkpoint(init)
+    corrections_only = tcfg.method == "dagger"
+    sft_frames = read_policy_frames(sft) if sft is not None else None
+    buffers = round_buffers(dataset, round_k, corrections_only=corrections_only, sft_frames=sft_frames)
+    width = next(iter(buffers.values())).state.shape[1]
+    if width != policy.cfg.state_dim:
+        raise FlowproError(f"{init} takes a {policy.cfg.state_dim}-dim input but {dataset}'s frames give {width} "
+                           "(observation.state + observation.environment_state)")
+    ref = None
+    if tcfg.method in PREFERENCE_METHODS:
+        ref = copy.deepcopy(policy) if reference is None else load_checkpoint(reference)[0]
+        ref.requires_grad_(False).eval()
+    sizes = {b: len(v) for b, v in buffers.items()}
+    echo(f"round {round_k}: {tcfg.method} on {', '.join(f'{b} {n}' for b, n in sizes.items())} tuples")
+    out.mkdir(parents=True, exist_ok=True)
+    train_round(policy, ref, buffers, round_k, tcfg, metrics_path=out / "metrics.jsonl",
+                state_dir=out / "train_state", dist=dist)
+    ckpt = out / "checkpoint"
+    if dist.is_main:
+        save_checkpoint(policy, ckpt, {"round": round_k, "method": tcfg.method, "init": str(init),
+                                       "dataset": str(dataset), "processes": dist.world, "parent": meta})
+    dist.barrier()
+    return ckpt, sizes
+
+
+def success_table(records: list[RoundRecord]) -> str:
+    """The evaluation table printed at the end of a run."""
+    lines = ["round  method   ID success        OOD success       mean completion (ID)"]
+    for r in records:
+        by = {e["split"]: e for e in r.evals}
+        cells = []
+        for split in ("id", "ood"):
+            e = by.get(split)
+            cells.append(f"{e['successes']}/{e['n']} ({100 * float(e['success_rate']):5.1f} %)" if e else "-")
+        t = by.get("id", {}).get("mean_completion_s")
+        lines.append(f"{r.round:>5}  {r.method:7s}  {cells[0]:16s}  {cells[1]:16s}  "
+                     f"{f'{t:.1f} s' if isinstance(t, float) else '-'}")
+    return "\n".join(lines)
+
