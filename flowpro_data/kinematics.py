@@ -187,24 +187,52 @@ _CHAIN_BLOCK = 2048
 configuration; three times that for 25k at once)."""
 
 
+Terms = tuple[tuple[int, float], ...]
+"""A linear combination sum_j coef_j * v_j of frame axes, as (j, coef) pairs in increasing j, zeros left out."""
+
+
 @dataclass(frozen=True)
 class _SerialChain:
     """The EE frame's support chain as numpy constants, every arm joint turned to move about (along) z.
 
     Frames G_k follow each arm joint k's motion, rotated by a constant A_k so that the joint's axis is
-    G_k's z axis: G_k = G_{k-1} C_k Z_k(q_k), with C_k constant (``R_const[k]``, ``p_const[k]``; the
-    first one places joint 0 in the world, URDF joints that are not arm joints are folded in at their
-    neutral position) and Z_k a rotation about z (revolute) or a translation along z (prismatic).
-    The EE frame is G_last (``R_last_ee``, ``p_last_ee``).
+    G_k's z axis: G_k = G_{k-1} C_k Z_k(q_k), with C_k constant (the first one places joint 0 in the
+    world; URDF joints that are not arm joints are folded in at their neutral position) and Z_k a
+    rotation about z (revolute) or a translation along z (prismatic). The EE frame is G_last C_ee.
+
+    A constant is kept as what it does to a frame's axes x, y, z (columns of its rotation, world
+    vectors): ``R_terms[k][i]`` makes the new axis i and ``p_terms[k]`` the offset, as sparse
+    combinations of the old axes. Index 0 of both is the first placement from the world (constant
+    columns, ``R_first``/``p_first``), and the last entries (``R_ee_terms``, ``p_ee_terms``) the EE frame.
     """
 
-    R_const: tuple[FloatArray, ...]
-    p_const: tuple[FloatArray, ...]
+    R_first: FloatArray
+    p_first: FloatArray
+    R_terms: tuple[tuple[Terms, Terms, Terms], ...]
+    p_terms: tuple[Terms, ...]
     revolute: tuple[bool, ...]
     col: tuple[int, ...]
     """Each chain joint's position in the recipe's joint order."""
-    R_last_ee: FloatArray
-    p_last_ee: FloatArray
+    R_ee_terms: tuple[Terms, Terms, Terms]
+    p_ee_terms: Terms
+
+
+_DROP_BELOW = 1e-15
+"""Entries of the chain's constant rotations and offsets this small (rounding residue of the URDF's rpy)
+are left out of the products: they change no pose by more than 1e-15."""
+
+
+def _terms(v: FloatArray) -> Terms:
+    return tuple((j, float(c)) for j, c in enumerate(v) if abs(c) >= _DROP_BELOW)
+
+
+def _combine(axes: list[FloatArray], terms: Terms, shape: tuple[int, int]) -> FloatArray:
+    """sum_j coef_j * axes[j] in increasing j (a fixed order: every row rounds the same in any batch)."""
+    out: FloatArray | None = None
+    for j, c in terms:
+        term = axes[j] if c == 1.0 else -axes[j] if c == -1.0 else c * axes[j]
+        out = term if out is None else out + term
+    return np.zeros(shape) if out is None else out
 
 
 def _frame_with_z(axis: FloatArray) -> FloatArray:
@@ -260,8 +288,14 @@ def _serial_chain(arm: ArmModel) -> _SerialChain | None:
         cols.append(col_of[jid])
         M = pin.SE3(A.T, np.zeros(3))
     M = M * frame.placement
-    chain = _SerialChain(tuple(R_c), tuple(p_c), tuple(revolute), tuple(cols), np.array(M.rotation),
-                         np.array(M.translation))
+    if not R_c:
+        return None  # no arm joint moves the EE frame
+    R_ee, p_ee = np.array(M.rotation), np.array(M.translation)
+    chain = _SerialChain(
+        R_first=R_c[0], p_first=p_c[0],
+        R_terms=tuple((_terms(R[:, 0]), _terms(R[:, 1]), _terms(R[:, 2])) for R in R_c),
+        p_terms=tuple(_terms(p) for p in p_c), revolute=tuple(revolute), col=tuple(cols),
+        R_ee_terms=(_terms(R_ee[:, 0]), _terms(R_ee[:, 1]), _terms(R_ee[:, 2])), p_ee_terms=_terms(p_ee))
     rng = np.random.default_rng(0)
     q_check = rng.uniform(np.maximum(arm.lower_rad, -3.0), np.minimum(arm.upper_rad, 3.0), (4, arm.n_joints))
     p, R, J = _chain_kinematics(chain, q_check, arm.n_joints, jacobian=True)
@@ -278,41 +312,37 @@ def _chain_kinematics(chain: _SerialChain, q: FloatArray, n_joints: int, *, jaco
                       ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
     """Batched EE pose, and the world-aligned Jacobian at the EE origin, of configurations q (N, n).
 
-    A revolute joint's column is (z x (p_ee - o), z), a prismatic one's (z, 0), with z the joint's axis
-    and o its origin in the world frame: the z column and the origin of its aligned frame G_k.
-    Products with the constants are single matrix products over all N (rows of (3N, 3) stacks).
+    The current frame is its three axes (N, 3 each, world vectors) and origin (N, 3). A revolute
+    joint's Jacobian column is (z x (p_ee - o), z), a prismatic one's (z, 0), with z the joint's axis
+    and o its origin in the world frame: the z axis and the origin of its aligned frame G_k.
+    Everything is elementwise in a fixed order (no BLAS, whose kernels depend on the batch size), so
+    a configuration's result does not depend on the others in the batch.
     """
     N = len(q)
-    R = np.broadcast_to(np.eye(3), (N, 3, 3))
-    p = np.zeros((N, 3))
-    axes: list[FloatArray] = []
-    origins: list[FloatArray] = []
-    for k, Rc in enumerate(chain.R_const):
+    shape = (N, 3)
+    axes = [np.broadcast_to(chain.R_first[:, i], shape) for i in range(3)]
+    p: FloatArray = np.broadcast_to(chain.p_first, shape)
+    z_world: list[FloatArray] = []
+    o_world: list[FloatArray] = []
+    for k in range(len(chain.revolute)):
         if k:
-            p = p + (R.reshape(-1, 3) @ chain.p_const[k]).reshape(N, 3)
-            R = (R.reshape(-1, 3) @ Rc).reshape(N, 3, 3)
-        else:  # from the world: no product needed
-            p = np.broadcast_to(chain.p_const[0], (N, 3))
-            R = np.broadcast_to(Rc, (N, 3, 3))
+            p = p + _combine(axes, chain.p_terms[k], shape)
+            axes = [_combine(axes, chain.R_terms[k][i], shape) for i in range(3)]
         qk = q[:, chain.col[k], None]
-        if chain.revolute[k]:  # R <- R Rz(q): columns x, y turn, z stays
+        if chain.revolute[k]:  # turn x and y about z by q
             c, s = np.cos(qk), np.sin(qk)
-            x, y = R[:, :, 0], R[:, :, 1]
-            turned = np.empty_like(R)
-            turned[:, :, 0] = c * x + s * y
-            turned[:, :, 1] = c * y - s * x
-            turned[:, :, 2] = R[:, :, 2]
-            R = turned
+            x, y = axes[0], axes[1]
+            axes = [c * x + s * y, c * y - s * x, axes[2]]
         else:
-            p = p + R[:, :, 2] * qk
-        axes.append(R[:, :, 2])
-        origins.append(p)
-    p_ee = p + (R.reshape(-1, 3) @ chain.p_last_ee).reshape(N, 3)
-    R_ee = (R.reshape(-1, 3) @ chain.R_last_ee).reshape(N, 3, 3)
+            p = p + axes[2] * qk
+        z_world.append(axes[2])
+        o_world.append(p)
+    p_ee = p + _combine(axes, chain.p_ee_terms, shape)
+    R_ee = np.stack([_combine(axes, chain.R_ee_terms[i], shape) for i in range(3)], axis=2)
     if not jacobian:
         return p_ee, R_ee, None
     J = np.zeros((N, 6, n_joints))
-    for k, (z, o) in enumerate(zip(axes, origins, strict=True)):
+    for k, (z, o) in enumerate(zip(z_world, o_world, strict=True)):
         col = chain.col[k]
         if chain.revolute[k]:
             r = p_ee - o

@@ -17,7 +17,9 @@ from flowpro_data.kinematics import (
     frame_jacobian,
     gripper_q_from_width,
     gripper_width,
+    rotation_log,
     solve_ik,
+    solve_ik_batch,
 )
 from flowpro_data.recipe import ArmSpec, load_recipe
 
@@ -209,3 +211,104 @@ def test_ik_rejects_bad_arguments(so101: ArmModel) -> None:
         solve_ik(so101, np.zeros((1, 3)), None, so101.neutral_q(), mode="orientation")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="2 position targets but 1 rotation targets"):
         solve_ik(so101, np.zeros((2, 3)), np.eye(3)[None], so101.neutral_q())
+
+
+# ---------------------------------------------------------------------------------------- batches
+def test_batched_fk_and_jacobians_match_pinocchio(arm: ArmModel) -> None:
+    q = np.stack([random_q(arm, s, margin=0.0) for s in range(40)])
+    p, R, J = arm.ee_poses_and_jacobians(q)
+    for t in range(len(q)):
+        p_ref, R_ref, J_ref = arm.ee_pose_and_jacobian(q[t])
+        np.testing.assert_allclose(p[t], p_ref, atol=1e-12)
+        np.testing.assert_allclose(R[t], R_ref, atol=1e-12)
+        np.testing.assert_allclose(J[t], J_ref, atol=1e-12)
+    np.testing.assert_array_equal(arm.ee_poses(q)[0], p)
+
+
+def test_batched_fk_with_held_and_prismatic_joints_on_the_chain() -> None:
+    # A finger frame of the Panda: joints 4-7 are held at neutral between the arm joints, and the
+    # prismatic finger joint is one of the "arm" joints, listed out of chain order.
+    arm = ArmModel(ArmSpec(name="p", robot="panda", ee_frame="panda_leftfinger",
+                           joints=("panda_joint1", "panda_joint3", "panda_finger_joint1", "panda_joint2")))
+    q = np.stack([random_q(arm, s, margin=0.0) for s in range(10)])
+    p, R, J = arm.ee_poses_and_jacobians(q)
+    for t in range(len(q)):
+        p_ref, R_ref, J_ref = arm.ee_pose_and_jacobian(q[t])
+        np.testing.assert_allclose(p[t], p_ref, atol=1e-12)
+        np.testing.assert_allclose(R[t], R_ref, atol=1e-12)
+        np.testing.assert_allclose(J[t], J_ref, atol=1e-12)
+
+
+def test_rotation_log_matches_pinocchio_at_every_angle() -> None:
+    rng = np.random.default_rng(0)
+    axes = rng.normal(size=(60, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([[0.0, 1e-12, 1e-7, 1e-4], rng.uniform(0, np.pi, 40),
+                             np.pi - np.array([1e-2, 1.1e-3, 9e-4, 1e-5, 1e-9, 1e-12, 0.0]),
+                             rng.uniform(0.5, 3.0, 9)])
+    Rs = np.stack([pin.exp3(a * th) for a, th in zip(axes, angles, strict=True)])
+    w = rotation_log(Rs)
+    np.testing.assert_allclose(np.linalg.norm(w, axis=1), angles, atol=1e-12)
+    for R, wi in zip(Rs, w, strict=True):
+        np.testing.assert_allclose(pin.exp3(wi), R, atol=1e-12)  # +-pi axes are both right
+        if np.linalg.norm(wi) < np.pi - 1e-6:
+            np.testing.assert_allclose(wi, pin.log3(R), atol=1e-12)
+
+
+def _ik_problems(arm: ArmModel, n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """n reachable targets with perturbed orientations, seeds 0.3 rad off, a few seeds on a limit."""
+    rng = np.random.default_rng(seed)
+    q_true = np.stack([random_q(arm, seed * 1000 + i, margin=0.3) for i in range(n)])
+    p, R = fk(arm, q_true)
+    R = R @ np.stack([pin.exp3(rng.normal(size=3) * 0.2) for _ in range(n)])
+    q_seed = arm.clip(q_true + rng.uniform(-0.3, 0.3, q_true.shape))
+    q_seed[: n // 10] = arm.lower_rad
+    return p, R, q_seed
+
+
+@pytest.mark.parametrize("mode", ["position", "pose"])
+def test_batched_ik_matches_the_per_target_solver(so101: ArmModel, ur5: ArmModel, mode: str) -> None:
+    arm = so101 if mode == "position" else ur5
+    p, R, q_seed = _ik_problems(arm, 60, seed=1)
+    params = IkParams(max_iters=30) if mode == "position" else IkParams()
+    batch = solve_ik_batch(arm, p, R, q_seed, mode=mode, params=params)  # type: ignore[arg-type]
+    for t in range(len(p)):
+        one = solve_ik(arm, p[t:t + 1], R[t:t + 1], q_seed[t], mode=mode, params=params)  # type: ignore[arg-type]
+        assert batch.iterations[t] == one.iterations[0]
+        assert batch.success[t] == one.success[0]
+        np.testing.assert_allclose(batch.q_rad[t], one.q_rad[0], atol=1e-9)
+        np.testing.assert_allclose(batch.pos_err_m[t], one.pos_err_m[0], atol=1e-12)
+        np.testing.assert_allclose(batch.rot_err_rad[t], one.rot_err_rad[0], atol=1e-9)
+    assert batch.success[len(p) // 10:].mean() > 0.9  # the problems are meaningful (seeds on a limit may fail)
+    assert np.all(batch.q_rad >= arm.lower_rad) and np.all(batch.q_rad <= arm.upper_rad)
+
+
+def test_batched_fk_result_does_not_depend_on_the_batch(arm: ArmModel) -> None:
+    # Bitwise: a configuration rounds the same alone and among thousands (no size-dependent BLAS kernels).
+    q = np.random.default_rng(5).uniform(np.maximum(arm.lower_rad, -3.0), np.minimum(arm.upper_rad, 3.0),
+                                         (3000, arm.n_joints))
+    whole = arm.ee_poses_and_jacobians(q)
+    for part in (slice(0, 1), slice(1, 2), slice(17, 60), slice(2040, 2060), slice(100, 3000)):
+        for x, y in zip(whole, arm.ee_poses_and_jacobians(q[part]), strict=True):
+            np.testing.assert_array_equal(x[part], y)
+
+
+def test_batched_ik_result_does_not_depend_on_the_batch(so101: ArmModel) -> None:
+    # What lets build_pairs batch chunks freely and give the same table with any number of workers.
+    p, R, q_seed = _ik_problems(so101, 300, seed=2)
+    whole = solve_ik_batch(so101, p, R, q_seed, mode="position", params=IkParams(max_iters=30))
+    for part in (slice(0, 1), slice(7, 8), slice(3, 20), slice(20, 300)):
+        alone = solve_ik_batch(so101, p[part], R[part], q_seed[part], mode="position", params=IkParams(max_iters=30))
+        np.testing.assert_array_equal(alone.q_rad, whole.q_rad[part])
+        np.testing.assert_array_equal(alone.iterations, whole.iterations[part])
+
+
+def test_batched_ik_position_only_and_empty_batches(so101: ArmModel) -> None:
+    p, _, q_seed = _ik_problems(so101, 12, seed=3)
+    sol = solve_ik_batch(so101, p, None, q_seed, mode="position")
+    assert sol.success.all() and np.isnan(sol.rot_err_rad).all()
+    np.testing.assert_allclose(fk(so101, sol.q_rad)[0], p, atol=1e-4)
+    empty = solve_ik_batch(so101, np.zeros((0, 3)), None, np.zeros((0, 5)), mode="position")
+    assert empty.q_rad.shape == (0, 5)
+    with pytest.raises(ValueError, match="unknown IK mode"):
+        solve_ik_batch(so101, p, None, q_seed, mode="orientation")  # type: ignore[arg-type]
