@@ -115,6 +115,9 @@ class Recipe:
     fps: int = DEFAULT_FPS
     tolerance_s: float = DEFAULT_TOLERANCE_S
     chunk_horizon: int = DEFAULT_CHUNK_HORIZON
+    takeover_negative_s: float = 1.0
+    """For datasets with takeovers but no rollback (``flowpro-ingest --from-lerobot``): how much of the
+    policy's execution before each takeover becomes tau_l (not published; 1 s is about one action chunk)."""
     robot_type: str | None = None
     task: str | None = None
     topics: Topics = field(default_factory=Topics)
@@ -221,7 +224,8 @@ def recipe_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Recipe:
                           gop=vd.get("gop", 2))
     return Recipe(
         name=raw["name"], fps=ds.get("fps", DEFAULT_FPS), tolerance_s=ds.get("tolerance_s", DEFAULT_TOLERANCE_S),
-        chunk_horizon=ds.get("chunk_horizon", DEFAULT_CHUNK_HORIZON), robot_type=raw.get("robot_type"),
+        chunk_horizon=ds.get("chunk_horizon", DEFAULT_CHUNK_HORIZON),
+        takeover_negative_s=float(ds.get("takeover_negative_s", 1.0)), robot_type=raw.get("robot_type"),
         task=raw.get("task"), topics=topics,
         cameras=dict(raw["cameras"]) if "cameras" in raw else None, arms=tuple(arms),
         alignment=AlignmentWeights(**raw.get("alignment", {})), video=video, source=source,

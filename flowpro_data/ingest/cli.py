@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="import a LeRobot v3.0 dataset with DAgger or HIL-SERL intervention columns instead of logs")
     p.add_argument("--negative-seconds", type=float, metavar="S",
                    help="with --from-lerobot: seconds of policy execution before each takeover that become "
-                   "tau_l (default 1)")
+                   "tau_l (default: the recipe's dataset.takeover_negative_s with --recipe, else 1)")
     p.add_argument("-v", "--verbose", action="count", default=0)
     p.add_argument("-q", "--quiet", action="store_true")
     return p
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     return report.exit_code
 
 
-LOG_ONLY_OPTIONS = ("recipe", "task", "append", "force", "codec")
+LOG_ONLY_OPTIONS = ("task", "append", "force", "codec")
 
 
 def _check_mode(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -113,11 +113,14 @@ def _check_mode(parser: argparse.ArgumentParser, args: argparse.Namespace) -> No
 
 def _from_lerobot(args: argparse.Namespace, report_path: Path) -> int:
     from flowpro_data.ingest.from_lerobot import DEFAULT_NEGATIVE_SECONDS, FromLerobotConfig, run_from_lerobot
+    from flowpro_data.recipe import load_recipe
 
     try:
+        negative_s = args.negative_seconds
+        if negative_s is None:
+            negative_s = load_recipe(args.recipe).takeover_negative_s if args.recipe else DEFAULT_NEGATIVE_SECONDS
         cfg = FromLerobotConfig(source=args.from_lerobot, out=args.out, overwrite=args.overwrite,
-                                negative_seconds=args.negative_seconds if args.negative_seconds is not None
-                                else DEFAULT_NEGATIVE_SECONDS, repo_id=args.repo_id, report=report_path)
+                                negative_seconds=negative_s, repo_id=args.repo_id, report=report_path)
         report = run_from_lerobot(cfg)
     except FlowproError as exc:
         print(f"flowpro-ingest: error: {exc}", file=sys.stderr)

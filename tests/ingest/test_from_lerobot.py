@@ -427,3 +427,13 @@ def test_overwrite_replaces_the_import_whole(dagger: tuple[Path, Path, Any, Any]
     check_labels_src = out.parent / "src"
     check_labels_src.symlink_to(src)  # check_labels reads the source beside the output
     check_labels(out, DAGGER, negative_frames=6)
+
+
+def test_the_recipe_sets_the_negative_seconds(dagger: tuple[Path, Path, Any, Any], tmp_path: Path) -> None:
+    src = dagger[0]
+    recipe = tmp_path / "half.toml"
+    recipe.write_text('name = "half"\n[dataset]\nfps = 30\ntakeover_negative_s = 0.5\n')
+    code, report, _ = run_cli(tmp_path, src, "--recipe", str(recipe))
+    assert code == 0 and report["negative_seconds"] == 0.5
+    code, report, _ = run_cli(tmp_path, src, "--recipe", str(recipe), "--negative-seconds", "2", out="ds2")
+    assert code == 0 and report["negative_seconds"] == 2.0  # the flag wins over the recipe
