@@ -10,6 +10,11 @@ neutral position. Arrays are float64.
 Shapes: ``q_tj`` (T, n) joint positions over T samples; ``p_world_ee`` (T, 3) m; ``R_world_ee``
 (T, 3, 3); Jacobians (6, n) with rows (vx, vy, vz, wx, wy, wz) in the world-aligned frame at the
 end-effector origin (Pinocchio's LOCAL_WORLD_ALIGNED, rotated into the recipe world frame).
+
+Batches: Pinocchio is called once per configuration, ~25 us each through Python. For many
+configurations (``fk``, ``ArmModel.ee_poses``, ``ee_poses_and_jacobians``, ``solve_ik_batch``) the
+end-effector chain is evaluated with numpy over the whole batch instead (checked against Pinocchio
+when the model is built); it rounds every configuration the same whatever else is in the batch.
 """
 
 from __future__ import annotations
@@ -120,7 +125,7 @@ class ArmModel:
         """Arm joints clipped into the URDF position limits."""
         return np.clip(q_j, self.lower_rad, self.upper_rad)
 
-    # -- single-configuration primitives (the batch functions and the IK loop build on these) --
+    # -- single-configuration primitives (Pinocchio; the per-target IK loop builds on these) --
     def _placement(self, q_full: FloatArray, frame_id: int) -> pin.SE3:
         pin.forwardKinematics(self.model, self._data, q_full)
         return self._M_world_base * pin.updateFramePlacement(self.model, self._data, frame_id)
@@ -246,8 +251,8 @@ def _frame_with_z(axis: FloatArray) -> FloatArray:
 def _serial_chain(arm: ArmModel) -> _SerialChain | None:
     """The arm's EE chain as numpy constants, or None where it cannot be expressed so.
 
-    Pinocchio costs ~25 us per configuration through Python; the batched numpy chain evaluates hundreds
-    of configurations in about the time of a dozen, which is what batched IK needs. Joints must be
+    Pinocchio costs ~25 us per configuration through Python; the batched numpy chain costs ~1 us per
+    configuration in batches of hundreds, which is what batched IK needs. Joints must be
     revolute or prismatic (motion subspace a pure rotation or translation). The chain is checked
     against Pinocchio at a few configurations, so a joint model it misreads falls back to Pinocchio
     rather than giving wrong poses.

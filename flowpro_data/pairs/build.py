@@ -62,7 +62,7 @@ class BuildConfig:
     horizon: int | None = None
     overwrite: bool = False
     workers: int = 1
-    """Processes that build the interventions' tuples in parallel (IK dominates the cost)."""
+    """Processes that build the interventions' tuples in parallel, this one included (IK dominates the cost)."""
     rule: BridgeRule = field(default_factory=BridgeRule)
     gates: ChunkGates = field(default_factory=ChunkGates)
 
@@ -133,8 +133,11 @@ def build_pairs(cfg: BuildConfig) -> BuildSummary:
     if cfg.workers > 1 and len(interventions) > 1:
         n = min(cfg.workers, len(interventions))
         parts = [interventions[i * len(interventions) // n:(i + 1) * len(interventions) // n] for i in range(n)]
-        with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool:
-            for cols, tuples, failures, distances in pool.map(_build_some, [cfg] * n, [frames] * n, parts, [H] * n):
+        # this process builds the first share while n - 1 spawned ones (each ~1 s of imports first) build the rest
+        with ProcessPoolExecutor(max_workers=n - 1, mp_context=get_context("spawn")) as pool:
+            others = [pool.submit(_build_some, cfg, frames, part, H) for part in parts[1:]]
+            shares = [_build_some(cfg, frames, parts[0], H), *(f.result() for f in others)]
+            for cols, tuples, failures, distances in shares:
                 for k, v in cols.items():
                     rows.cols[k] += v
                 summary.tuples.update(tuples)
@@ -165,9 +168,9 @@ def build_pairs(cfg: BuildConfig) -> BuildSummary:
 
 def _build_some(cfg: BuildConfig, frames: Frames, interventions: list[dict[str, Any]], H: int
                 ) -> tuple[dict[str, list[Any]], Counter, Counter, list[float]]:
-    """A worker process's share: the tuples of some interventions (rows in order, counters).
+    """One share of the interventions, built here or in a spawned worker: their tuples (rows in order, counters).
 
-    The frames come from the parent (pickled, ~10 ms for 50k frames) rather than being read again (~1 s).
+    A worker gets the frames from the parent (pickled, ~10 ms for 50k frames) rather than reading them again (~1 s).
     """
     robot = RobotKinematics.from_recipe(cfg.recipe, frames.state_names, str(cfg.dataset))
     rows, summary = _Rows(), BuildSummary(pairs_path(cfg.dataset, cfg.round))

@@ -13,6 +13,10 @@ The bridge starts at M's measured pose (where the robot is) and ends on the pose
 *command* at J, with the command trajectory's velocity there, so it joins the recorded commands that
 follow without a seam. (Ending on the measured state at J instead leaves a jump of the actuator lag,
 50-80 ms of motion, which the joint-speed gate rejects.) M' and J are found on measured states.
+
+Speed: the IK of the bridges is the cost. Chunks are built in batches (``synthetic_chunks``, many
+interventions at once) and every IK step runs over the whole batch (kinematics.solve_ik_batch); each
+chunk comes out exactly as if it had been solved alone.
 """
 
 from __future__ import annotations
