@@ -27,17 +27,21 @@ from flowpro_data.fpo.ppo import PpoArgs
 log = get_logger("fpo")
 
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    # The GridWorld reference settings are the dataclasses' defaults (RESEARCH.md, FPO / GridWorld).
-    "gridworld": {"harness": {"total_steps": 200_000}, "fpo": {}, "ppo": {}},
-    # Pendulum-v1 and other gymnasium control tasks: FPO++ ratio and clip, N = 16 (arXiv 2602.02481),
-    # a learned std for PPO, rewards scaled to about [-1.6, 0] per step. Not from a paper: chosen here.
-    "gym": {"harness": {"total_steps": 100_000, "num_envs": 8, "rollout_steps": 256, "gamma": 0.95,
-                        "gae_lambda": 0.95, "minibatches": 8, "lr": 1e-3, "clip": 0.05, "reward_scale": 0.1},
-            "fpo": {"ratio": "per_sample", "n_samples": 16},
+    # The GridWorld reference settings are the dataclasses' defaults (RESEARCH.md, FPO / GridWorld); both
+    # algorithms reach 100 % success well inside 40k steps (bench/fpo).
+    "gridworld": {"harness": {"total_steps": 40_960}, "fpo": {}, "ppo": {}},
+    # Pendulum-v1 and other gymnasium control tasks. Not from a paper, chosen here on Pendulum (seed 0, 60k
+    # steps): clip 0.2 learned much faster than FPO++'s 0.05 for both algorithms; N = 16 draws, averaged;
+    # a learned std for PPO; rewards scaled to about [-1.6, 0] per step; gamma 0.95.
+    "gym": {"harness": {"total_steps": 61_440, "num_envs": 8, "rollout_steps": 256, "gamma": 0.95,
+                        "gae_lambda": 0.95, "minibatches": 8, "lr": 1e-3, "clip": 0.2, "reward_scale": 0.1},
+            "fpo": {"ratio": "mean", "n_samples": 16},
             "ppo": {"learn_std": True, "init_std": 0.5}},
-    # The bimanual simulator from a flowpro-train checkpoint: small steps around the imitation policy.
-    "sim": {"harness": {"total_steps": 20_000, "num_envs": 4, "rollout_steps": 64, "gamma": 0.99,
-                        "gae_lambda": 0.95, "epochs": 4, "minibatches": 4, "lr": 1e-5, "clip": 0.05},
+    # The bimanual simulator from a flowpro-train checkpoint: small, FPO++-style steps around the imitation
+    # policy (per-draw ratios, clip 0.05), a few epochs per batch. Not tuned: no trained checkpoints existed
+    # when this was written (bench/RESULTS.md).
+    "sim": {"harness": {"total_steps": 10_240, "num_envs": 4, "rollout_steps": 64, "gamma": 0.99,
+                        "gae_lambda": 0.95, "epochs": 4, "minibatches": 4, "lr": 1e-4, "clip": 0.05},
             "fpo": {"ratio": "per_sample", "n_samples": 8}, "ppo": {}},
 }
 
@@ -123,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="evaluate the mean (PPO) / zero-noise (FPO) action instead of sampling")
     p.add_argument("--save-every", type=int, default=0, metavar="K", help="checkpoint every K iterations")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the networks are tiny)")
-    p.add_argument("--sim-horizon-s", type=float, metavar="S", help="sim: episode time limit in seconds")
+    p.add_argument("--sim-time-limit-s", type=float, metavar="S", help="sim: episode time limit (default 25 s)")
     p.add_argument("-q", "--quiet", action="store_true")
     seen: set[str] = set()
     shared = {f.name for f in fields(FpoArgs)} & {f.name for f in fields(PpoArgs)}
@@ -187,6 +191,13 @@ def run(cfg: RunConfig, env_options: dict[str, Any] | None = None) -> RunSummary
     torch.set_num_threads(cfg.threads)
     h = cfg.harness
     spec = parse_env(cfg.env)
+    if spec.kind == "sim":
+        from flowpro_data.fpo.envs import load_init_policy
+        from flowpro_data.fpo.sim_env import sim_env_options
+
+        if cfg.init is None or cfg.algo != "fpo":
+            raise UsageError("--env sim fine-tunes a flowpro-train checkpoint: use --algo fpo --init CKPT")
+        spec = spec.with_options(**sim_env_options(load_init_policy(cfg.init)), gamma=h.gamma)
     if env_options:
         spec = spec.with_options(**env_options)
     env_fn = spec.factory()
@@ -252,9 +263,9 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(quiet=args.quiet)
     try:
         cfg = config_from_args(args)
-        env_options = {"horizon_s": args.sim_horizon_s} if args.sim_horizon_s is not None else None
-        if env_options and not args.env == "sim":
-            raise UsageError("--sim-horizon-s applies to --env sim only")
+        env_options = {"time_limit_s": args.sim_time_limit_s} if args.sim_time_limit_s is not None else None
+        if env_options and args.env != "sim":
+            raise UsageError("--sim-time-limit-s applies to --env sim only")
         summary = run(cfg, env_options)
     except FlowproError as exc:
         print(f"flowpro-fpo: error: {exc}", file=sys.stderr)

@@ -101,8 +101,9 @@ def fpo_ratio_per_sample(l_old: Tensor, l_new: Tensor, loss_cap: float, ratio_ca
 class FlowAgent:
     """The FPO side of the harness's Agent protocol (``flowpro_data.fpo.harness.Agent``).
 
-    Stored actions are whole chunks flattened to (E, H * A) in environment units (the CFM loss is over the
-    chunk); the environment gets the first ``n_execute`` steps, shaped like its action space.
+    Stored actions are whole chunks flattened to (E, H * A) in environment units: the behaviour policy
+    sampled the whole chunk and the CFM loss is over the whole chunk, so the ratio is that of the chunk,
+    including frames the environment never plays. The environment gets the frames its action space holds.
     """
 
     name = "fpo"
@@ -116,16 +117,15 @@ class FlowAgent:
         self.ema = copy.deepcopy(policy).requires_grad_(False) if args.ema_decay > 0 else None
         cfg = policy.cfg
         self.chunk_shape = (cfg.horizon, cfg.action_dim)
-        n_env = 1
-        for d in action_shape:
-            n_env *= d
-        if n_env != cfg.n_execute * cfg.action_dim:
-            raise ValueError(f"the environment's action shape {action_shape} does not hold n_execute x action_dim "
-                             f"= {cfg.n_execute} x {cfg.action_dim} of the policy's chunk {self.chunk_shape}")
+        # (A,): one action per step (horizon-1 policies); (F, A): the first F frames of each chunk.
+        self.frames = action_shape[0] if len(action_shape) == 2 else 1
+        if action_shape[-1] != cfg.action_dim or len(action_shape) > 2 or self.frames > cfg.horizon:
+            raise ValueError(f"the environment's action shape {action_shape} is neither (action_dim,) nor "
+                             f"(frames <= horizon, action_dim) for the policy's chunk {self.chunk_shape}")
 
     # ------------------------------------------------------------------------------------------ acting
     def _env_action(self, chunk: Tensor) -> Tensor:
-        return chunk[:, : self.actor.cfg.n_execute].reshape(chunk.shape[0], *self.action_shape)
+        return chunk[:, : self.frames].reshape(chunk.shape[0], *self.action_shape)
 
     def act(self, obs: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """Sample chunks from fresh noise; draw and return the N (t, eps) pairs to store with them."""

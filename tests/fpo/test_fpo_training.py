@@ -55,7 +55,7 @@ def test_ratio_is_not_one_when_the_stored_draws_are_replaced() -> None:
     obs, actions, extras = buf.flat()
     extras = tr.agent.prepare(obs, actions, extras, [torch.arange(60)])
     fresh = {**extras, "t": torch.rand(60, 16), "eps": torch.randn(60, 16, 1, 2)}
-    assert float((tr.agent.ratio(obs, actions, fresh) - 1).abs().max()) > 0.1
+    assert (tr.agent.ratio(obs, actions, fresh) - 1).abs().max().item() > 0.1
 
 
 def test_ema_tracks_the_weights_and_is_what_evaluation_uses() -> None:
