@@ -197,7 +197,7 @@ class Trainer:
         buf: RolloutBuffer | None = None
         for t in range(a.rollout_steps):
             obs_t = torch.from_numpy(self.obs)
-            with torch.no_grad():
+            with torch.inference_mode():  # ~10 % cheaper than no_grad; the buffer copies the results
                 stored, env_action, extras = self.agent.act(obs_t)
                 value = self.critic(obs_t)
             if buf is None:
@@ -210,8 +210,9 @@ class Trainer:
             bootstrap = np.asarray(truncated) & ~np.asarray(terminated)
             if bootstrap.any():
                 final_obs = torch.as_tensor(np.stack(infos["final_obs"][bootstrap]), dtype=torch.float32)
-                with torch.no_grad():
-                    scaled[torch.from_numpy(bootstrap)] += a.gamma * self.critic(final_obs)
+                with torch.inference_mode():
+                    v_final = self.critic(final_obs)
+                scaled[torch.from_numpy(bootstrap)] += a.gamma * v_final
             ended = np.asarray(terminated) | np.asarray(truncated)
             buf.rewards[t], buf.dones[t] = scaled, torch.from_numpy(ended)
             self._track(reward, ended, infos, stats)
@@ -327,7 +328,7 @@ def evaluate(agent: Agent, env_fn: Callable[[], gym.Env], episodes: int, seed: i
         assert isinstance(space, gym.spaces.Box)
         while (done < quota).any():
             obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
-            with torch.no_grad():
+            with torch.inference_mode():
                 action = agent.act_eval(obs_t, deterministic)
             obs, reward, terminated, truncated, infos = envs.step(np.clip(action.numpy(), space.low, space.high))
             ep_ret += reward
