@@ -2,8 +2,9 @@
 
 Records policy rollouts with operator interventions and a few expert demonstrations, ingests both
 into LeRobot v3.0 datasets, builds the round-1 preference pairs (with the demonstrations as SFT
-tuples), writes a Rerun recording of a pair, and prints the summaries and where everything is.
-Training joins here as it is built.
+tuples), writes a Rerun recording of a pair, then runs ``flowpro-train`` in miniature: SFT on simulated
+demonstrations and one RPRO round (roll out, operator corrections, ingest, pairs, train), and prints the
+evaluation table. About 6 to 8 minutes on 2 cores.
 """
 
 from __future__ import annotations
@@ -12,12 +13,19 @@ import argparse
 import shutil
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from flowpro_data.console import setup_logging
 from flowpro_data.errors import FlowproError
 from flowpro_data.ingest.run import IngestConfig, run_ingest
 from flowpro_data.sim.cli import main as sim_main
+from flowpro_data.train.loop import LoopConfig
+
+DEMO_TRAINING = LoopConfig(out=Path("demo_out/train"), method="rpro", rounds=1, expert_episodes=40,
+                           rollout_episodes=10, eval_episodes=20, sft_steps=3000, round_steps=500, batch_size=128,
+                           stride=2)
+"""The training part of the demo: a small version of the ablation's protocol (bench/train/ablation.py)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sessions", type=int, default=2, help="rollout sessions to record (default 2)")
     p.add_argument("--episodes", type=int, default=3, help="episodes per session (default 3)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-train", action="store_true", help="stop after the pairs and the Rerun recording")
     return p
 
 
@@ -37,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     common = ["--episodes", str(args.episodes), "--seed", str(args.seed), "-q"]
-    print(f"[1/5] simulating {args.sessions} rollout session(s) and 1 expert session -> {out / 'logs'}")
+    print(f"[1/6] simulating {args.sessions} rollout session(s) and 1 expert session -> {out / 'logs'}")
     if sim_main(["--out", str(out / "logs" / "rollouts"), "--sessions", str(args.sessions), *common]) != 0:
         return 2
     if sim_main(["--out", str(out / "logs" / "expert"), "--mode", "expert", "--sessions", "1", *common]) != 0:
@@ -45,11 +54,11 @@ def main(argv: list[str] | None = None) -> int:
     reports = {}
     try:
         for step, (name, logs) in enumerate([("rollouts", "rollouts"), ("sft", "expert")], start=2):
-            print(f"[{step}/5] ingesting {logs} logs -> {out / 'datasets' / name}")
+            print(f"[{step}/6] ingesting {logs} logs -> {out / 'datasets' / name}")
             reports[name] = run_ingest(IngestConfig(inputs=(str(out / "logs" / logs),), out=out / "datasets" / name,
                                                     recipe="sim_bimanual", workers=2,
                                                     report=out / "datasets" / f"{name}.ingest-report.json"))
-        print(f"[4/5] building round-1 pairs -> {out / 'datasets' / 'rollouts' / 'pairs'}")
+        print(f"[4/6] building round-1 pairs -> {out / 'datasets' / 'rollouts' / 'pairs'}")
         from flowpro_data.pairs.build import BuildConfig, build_pairs
         from flowpro_data.recipe import load_recipe
 
@@ -59,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"demo: error: {exc}", file=sys.stderr)
         return 2
     rrd = out / "pairs.rrd"
-    print(f"[5/5] writing a Rerun recording of the first preference pair -> {rrd}")
+    print(f"[5/6] writing a Rerun recording of the first preference pair -> {rrd}")
     from flowpro_data.view.cli import main as view_main
 
     if view_main([str(out / "datasets" / "rollouts"), "--save", str(rrd), "-q"]) != 0:
@@ -67,6 +76,18 @@ def main(argv: list[str] | None = None) -> int:
     for name, report in reports.items():
         print(f"\n== {name} ==\n{report.summary()}")
     print(f"\n== pairs ==\n{pairs.text()}")
+    if not args.no_train:
+        print(f"\n[6/6] flowpro-train: SFT on demonstrations, then one RPRO round -> {out / 'train'}")
+        from flowpro_data.train.loop import SimLoop, success_table
+        from flowpro_data.train.plots import plot_rewards
+
+        try:
+            records = SimLoop(replace(DEMO_TRAINING, out=out / "train", seed=args.seed)).run()
+        except FlowproError as exc:
+            print(f"demo: error: {exc}", file=sys.stderr)
+            return 2
+        plot_rewards(out / "train" / "metrics.jsonl", out / "train" / "rewards.png")
+        print("\n== evaluation (success over unassisted episodes, fixed placements) ==\n" + success_table(records))
     print(f"\ndone in {time.perf_counter() - t0:.0f} s. Datasets (LeRobot v3.0): {out / 'datasets'}/rollouts, "
           f"{out / 'datasets'}/sft\nload one with: LeRobotDataset('flowpro/rollouts', root='{out}/datasets/rollouts')"
           f"\nsee the pair: rerun {rrd}   (or: flowpro-view {out}/datasets/rollouts)")

@@ -26,7 +26,8 @@ corrections and the demonstrations only), dpo (Flow-DPO), dpo_sft, pro (PRO with
 (lambda_PRO * L_PRO + lambda_SFT * L_SFT). beta is not published and decides a lot: sweep it
 (bench/train/ablation.py does).
 
-Runs unchanged under `accelerate launch --num_processes N` (data parallel; offline mode).
+Offline mode runs unchanged data-parallel under `accelerate launch --multi_gpu --num_processes N -m
+flowpro_data.train.cli ...` (on a CPU-only machine too: the processes join with gloo) or torchrun.
 """
 
 EXAMPLES = """\
@@ -76,6 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--k-draws", type=int, default=d.k_draws, help=f"(t, eps) draws per tuple (default {d.k_draws})")
     t.add_argument("--stride", type=int, default=d.stride, help="pair every S-th state (default 1)")
     t.add_argument("--workers", type=int, default=d.workers, help="processes for ingest and pairs (default 2)")
+    t.add_argument("--threads", type=int, default=d.torch_threads,
+                   help=f"torch intra-op threads (default {d.torch_threads}: fastest for the small head)")
+    g.add_argument("--time-limit", type=float, default=d.time_limit_s, metavar="S",
+                   help=f"episode time limit in simulated seconds (default {d.time_limit_s:g})")
     p.add_argument("-q", "--quiet", action="store_true")
     return p
 
@@ -102,7 +107,8 @@ def _simulate(args: argparse.Namespace, echo) -> int:  # type: ignore[no-untyped
                      eval_episodes=args.eval_episodes, sft_steps=args.sft_steps, round_steps=args.steps,
                      batch_size=args.batch_size, lr=args.lr, beta=args.beta, lambda_pro=args.lambda_pro,
                      lambda_sft=args.lambda_sft, k_draws=args.k_draws, stride=args.stride,
-                     reference=args.reference, init=args.init, sft_dataset=args.sft_dataset, workers=args.workers)
+                     reference=args.reference, init=args.init, sft_dataset=args.sft_dataset, workers=args.workers,
+                     torch_threads=args.threads, time_limit_s=args.time_limit)
     records = SimLoop(cfg, echo=echo).run()
     png = plot_rewards(args.out / "metrics.jsonl", args.out / "rewards.png")
     echo("\n" + success_table(records))
@@ -122,6 +128,9 @@ def _offline(args: argparse.Namespace, echo) -> int:  # type: ignore[no-untyped-
                                     ("--init", args.init)) if v is None]
     if missing:
         raise UsageError(f"offline mode needs --dataset, --pairs-round and --init; missing {', '.join(missing)}")
+    import torch
+
+    torch.set_num_threads(args.threads)
     dist = setup()
     tcfg = TrainConfig(method=args.method, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                        lr_final=args.lr / 4, k_draws=args.k_draws, seed=args.seed,

@@ -73,6 +73,9 @@ class LoopConfig:
     """Fine-tuning lr (cosine-decayed to lr / 4 after warm-up, as the paper's 1e-5 -> 2.5e-6)."""
     warmup_steps: int = 100
     k_draws: int = 4
+    """(t, eps) draws per tuple in the fine-tuning rounds (shared by chosen, rejected, policy, reference)."""
+    sft_k_draws: int = 1
+    """Draws per tuple in round 0: plain behaviour cloning needs no shared draws, so more steps for the cost."""
     beta: float = 10.0
     lambda_pro: float = 1.0
     lambda_sft: float = 1.0
@@ -89,6 +92,9 @@ class LoopConfig:
     one round 0 per seed."""
     sft_dataset: Path | None = None
     workers: int = 2
+    torch_threads: int = 1
+    """Intra-op threads of torch. The head is small: one thread is fastest, and two threads on a busy 2-core
+    machine made a step 9x slower (measured: 53 ms vs 484 ms)."""
 
     def __post_init__(self) -> None:
         problems = []
@@ -112,7 +118,7 @@ class LoopConfig:
         lr = self.sft_lr if sft else self.lr
         return TrainConfig(method="sft" if sft else self.method, steps=self.sft_steps if sft else self.round_steps,
                            batch_size=self.batch_size, lr=lr, lr_final=lr / 4, warmup_steps=self.warmup_steps,
-                           k_draws=self.k_draws, seed=self.seed * 1000 + round_k,
+                           k_draws=self.sft_k_draws if sft else self.k_draws, seed=self.seed * 1000 + round_k,
                            weights=LossWeights(self.beta, self.lambda_pro, self.lambda_sft))
 
 
@@ -179,6 +185,7 @@ class SimLoop:
     def __init__(self, cfg: LoopConfig, echo: Callable[[str], None] = print) -> None:
         self.cfg = cfg
         self.echo = echo
+        torch.set_num_threads(cfg.torch_threads)
         self.recipe = sim_recipe(cfg.recipe)
         from flowpro_data.sim.physics import BimanualSim
 
