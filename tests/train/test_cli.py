@@ -71,3 +71,31 @@ def test_offline_mode_needs_dataset_round_and_init(mini: MiniPipeline, tmp_path:
     assert main(["--dataset", str(mini.rollouts), "--init", str(tmp_path), "--out", str(tmp_path / "z"),
                  "--pairs-round", "1", "-q"]) == 2
     assert "is not a flowpro checkpoint" in capsys.readouterr().err
+
+
+def test_simulator_mode_runs_round_0_and_a_round_then_resumes(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    argv = ["--method", "rpro", "--rounds", "1", "--expert-episodes", "2", "--rollout-episodes", "2",
+            "--eval-episodes", "1", "--sft-steps", "10", "--steps", "4", "--batch-size", "8", "--time-limit", "6",
+            "--workers", "1", "--out", str(out)]
+    assert main(argv) == 0
+    first = capsys.readouterr().out
+    assert "round 0: SFT on" in first and "round 1: rolling out the round-0 policy for 2 episodes" in first
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["round"] for r in summary] == [0, 1] and summary[1]["method"] == "rpro"
+    for k in (0, 1):
+        evals = json.loads((out / f"round-00{k}" / "eval.json").read_text())
+        assert [e["split"] for e in evals] == ["id", "ood"] and all(e["n"] == 1 for e in evals)
+        assert (out / f"round-00{k}" / "checkpoint" / "model.safetensors").exists()
+    assert (out / "round-001" / "dataset" / "meta" / "info.json").exists()
+    lines = (out / "metrics.jsonl").read_text().count("\n")
+    assert lines == 10 + 4
+    assert main(argv) == 0  # everything exists: nothing is recomputed
+    again = capsys.readouterr().out
+    assert "rolling out" not in again and "SFT on" not in again
+    assert (out / "metrics.jsonl").read_text().count("\n") == lines
+    def table(text: str) -> list[str]:
+        return [ln for ln in text.splitlines() if ln.split()[:2] in (["0", "sft"], ["1", "rpro"])]
+
+    assert len(table(first)) == 2 and table(again) == table(first)  # the same evaluation table
