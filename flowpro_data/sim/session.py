@@ -8,6 +8,7 @@ byte-identical file.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import get_args
@@ -117,17 +118,21 @@ def _topics(recipe: Recipe, cameras: tuple[str, ...]) -> tuple[str, str, dict[st
     return t.state[0], t.action[0], {c: named.get(c, profile.camera_topic(c)) for c in cameras}
 
 
-def record_session(path: str | Path, cfg: SimConfig, policy: Policy | None = None) -> SessionSummary:
+def record_session(path: str | Path, cfg: SimConfig,
+                   policy: Policy | Callable[[BimanualSim], Policy] | None = None) -> SessionSummary:
     """Simulate ``cfg.episodes`` episodes and write them to ``path`` (written atomically).
 
     ``policy`` replaces the scripted base policy in rollout mode (e.g. a trained checkpoint); it
-    must map an Observation to 12 joint targets.
+    must map an Observation to 12 joint targets. A callable is given the session's simulator and
+    returns the policy (for policies that render their own camera images).
     """
     recipe = cfg.load_recipe()
     check_recipe(recipe)
     state_topic, action_topic, camera_topics = _topics(recipe, cfg.cameras)
     task = recipe.task or DEFAULT_TASK
     sim = BimanualSim(recipe)
+    if policy is not None and not isinstance(policy, Policy):
+        policy = policy(sim)
     renderer = SceneRenderer(sim, cfg.cameras, cfg.resolution, cfg.jpeg_quality) if cfg.cameras else None
     rng_epoch, rng_place, rng_streams, rng_operator = (
         np.random.default_rng(s) for s in np.random.SeedSequence(cfg.seed).spawn(4))

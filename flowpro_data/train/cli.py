@@ -61,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--sft-steps", type=int, default=d.sft_steps, help=f"round-0 steps (default {d.sft_steps})")
     g.add_argument("--reference", choices=("sft", "previous"), default=d.reference,
                    help="frozen reference of preference rounds (default: the SFT checkpoint)")
+    g.add_argument("--camera", choices=("top", "left_wrist", "right_wrist"),
+                   help="let the policy also look at this camera (small CNN; off by default: state only)")
     g.add_argument("--sft-dataset", type=Path, help="with --init: the demonstrations the checkpoint was trained on")
     o = p.add_argument_group("offline mode")
     o.add_argument("--dataset", type=Path, help="dataset whose pairs to train on")
@@ -108,7 +110,7 @@ def _simulate(args: argparse.Namespace, echo) -> int:  # type: ignore[no-untyped
                      batch_size=args.batch_size, lr=args.lr, beta=args.beta, lambda_pro=args.lambda_pro,
                      lambda_sft=args.lambda_sft, k_draws=args.k_draws, stride=args.stride,
                      reference=args.reference, init=args.init, sft_dataset=args.sft_dataset, workers=args.workers,
-                     torch_threads=args.threads, time_limit_s=args.time_limit)
+                     torch_threads=args.threads, time_limit_s=args.time_limit, camera=args.camera)
     records = SimLoop(cfg, echo=echo).run()
     png = plot_rewards(args.out / "metrics.jsonl", args.out / "rewards.png")
     echo("\n" + success_table(records))

@@ -21,12 +21,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
+from torch import Tensor
 
 from flowpro_data.errors import DatasetError
 from flowpro_data.keys import ACTION, OBS_ENV_STATE, OBS_STATE
 from flowpro_data.pairs.build import pairs_path
 from flowpro_data.pairs.chunks import held_slice
-from flowpro_data.train.trainer import TupleSet
+from flowpro_data.train.trainer import TupleSet, concat_tuples
+from flowpro_data.train.vision import tuple_images
 
 SFT_ROOT_KEY = b"flowpro.sft_root"
 
@@ -91,20 +93,39 @@ def read_policy_frames(root: Path) -> PolicyFrames:
                         episode_length={int(ep[s]): int(n) for s, n in zip(starts, lengths, strict=True)})
 
 
-def demonstration_tuples(frames: PolicyFrames, horizon: int, stride: int = 1) -> TupleSet:
+@dataclass(frozen=True)
+class CameraInput:
+    """Which camera frames go with the tuples (for a policy with ``PolicyConfig.camera``)."""
+
+    camera: str
+    image_size: tuple[int, int]
+
+
+def _images(frames: PolicyFrames, episodes: np.ndarray, frame_index: np.ndarray,
+            vision: CameraInput | None) -> Tensor | None:
+    if vision is None:
+        return None
+    return tuple_images(frames.root, vision.camera, episodes, frame_index, vision.image_size)
+
+
+def demonstration_tuples(frames: PolicyFrames, horizon: int, stride: int = 1,
+                         vision: CameraInput | None = None) -> TupleSet:
     """Identical tuples for every ``stride``-th frame: chosen = rejected = the next H actions (last one held
     past the episode's end, the rule flowpro-build-pairs uses for SFT rows)."""
-    rows, chunks = [], []
+    rows, chunks, eps, fis = [], [], [], []
     for ep, start in frames.episode_start.items():
         n = frames.episode_length[ep]
         for f in range(0, n, stride):
             rows.append(start + f)
+            eps.append(ep)
+            fis.append(f)
             chunks.append(held_slice(frames.action, start + f, start + n - 1, horizon))
     if not rows:
         raise DatasetError(f"{frames.root} has no frames")
     chunk = torch.from_numpy(np.stack(chunks))
     return TupleSet(torch.from_numpy(frames.state[np.asarray(rows)]), chunk, chunk.clone(),
-                    torch.ones(len(rows), dtype=torch.bool))
+                    torch.ones(len(rows), dtype=torch.bool),
+                    _images(frames, np.asarray(eps), np.asarray(fis), vision))
 
 
 def _chunks(column: pa.ChunkedArray, horizon: int, action_dim: int) -> np.ndarray:
@@ -112,15 +133,16 @@ def _chunks(column: pa.ChunkedArray, horizon: int, action_dim: int) -> np.ndarra
     return np.array(flat, dtype=np.float32).reshape(len(column), horizon, action_dim)
 
 
-def table_tuples(table: pa.Table, frames: PolicyFrames, what: str) -> TupleSet:
-    """The tuples of (a selection of) a pairs table, states looked up in ``frames``."""
+def table_tuples(table: pa.Table, frames: PolicyFrames, what: str, vision: CameraInput | None = None) -> TupleSet:
+    """The tuples of (a selection of) a pairs table, states (and frames) looked up in ``frames``' dataset."""
     horizon = len(table["chosen"][0].as_py())
     A = len(frames.action_names)
-    rows = frames.row_of(table["episode_index"].to_numpy(), table["frame_index"].to_numpy(), what)
+    episodes, frame_index = table["episode_index"].to_numpy(), table["frame_index"].to_numpy()
+    rows = frames.row_of(episodes, frame_index, what)
     kind = table["kind"].to_numpy(zero_copy_only=False)
     return TupleSet(torch.from_numpy(frames.state[rows]), torch.from_numpy(_chunks(table["chosen"], horizon, A)),
                     torch.from_numpy(_chunks(table["rejected"], horizon, A)),
-                    torch.from_numpy(kind == "identical"))
+                    torch.from_numpy(kind == "identical"), _images(frames, episodes, frame_index, vision))
 
 
 def _filter(table: pa.Table, column: str, values: tuple[str, ...], keep: bool) -> pa.Table:
@@ -139,7 +161,8 @@ def read_pairs(dataset: Path, round_k: int) -> pa.Table:
 
 
 def round_buffers(dataset: Path | None, round_k: int, *, earlier: Sequence[tuple[Path, int]] | None = None,
-                  corrections_only: bool = False, sft_frames: PolicyFrames | None = None) -> dict[str, TupleSet]:
+                  corrections_only: bool = False, sft_frames: PolicyFrames | None = None,
+                  vision: CameraInput | None = None) -> dict[str, TupleSet]:
     """The current / earlier / sft buffers for round ``round_k`` of ``dataset``'s pairs.
 
     ``dataset`` None: a round without new pairs (only ``earlier``). ``earlier`` lists the (dataset, round)
@@ -161,7 +184,7 @@ def round_buffers(dataset: Path | None, round_k: int, *, earlier: Sequence[tuple
         if table.num_rows:
             if root not in frames_of:
                 frames_of[root] = read_policy_frames(root)
-            sets[buffer].append(table_tuples(table, frames_of[root], what))
+            sets[buffer].append(table_tuples(table, frames_of[root], what, vision))
 
     for root, k in earlier:
         add("earlier", root, _filter(read_pairs(root, k), "source", interventions, True), str(pairs_path(root, k)))
@@ -184,10 +207,6 @@ def round_buffers(dataset: Path | None, round_k: int, *, earlier: Sequence[tuple
         raise DatasetError(f"the pairs of round {round_k} mix datasets with different policy inputs: {widths} "
                            "(one has observation.environment_state and the other not?)")
     return out
-
-
-def concat_tuples(sets: Sequence[TupleSet]) -> TupleSet:
-    return TupleSet(*(torch.cat([getattr(s, f) for s in sets]) for f in ("state", "chosen", "rejected", "identical")))
 
 
 def normalization_stats(tuples: TupleSet, relative_actions: bool) -> dict[str, torch.Tensor]:

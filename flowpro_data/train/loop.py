@@ -28,14 +28,20 @@ import logging
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 
 from flowpro_data.errors import DatasetError, FlowproError, UsageError
 from flowpro_data.recipe import Recipe, load_recipe
 from flowpro_data.train.checkpoint import load_checkpoint, save_checkpoint
-from flowpro_data.train.data import demonstration_tuples, normalization_stats, read_policy_frames, round_buffers
+from flowpro_data.train.data import (
+    CameraInput,
+    demonstration_tuples,
+    normalization_stats,
+    read_policy_frames,
+    round_buffers,
+)
 from flowpro_data.train.distributed import Dist
 from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS, LossWeights
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
@@ -87,6 +93,12 @@ class LoopConfig:
     depth: int = 3
     n_execute: int = 10
     time_limit_s: float = 25.0
+    camera: str | None = None
+    """Let the policy also look at this simulator camera (top, left_wrist, right_wrist); None: state only.
+    Recording then renders that camera at ``camera_resolution`` and ingests it as H.264."""
+    camera_resolution: tuple[int, int] = (96, 128)
+    image_size: tuple[int, int] = (48, 64)
+    """(height, width) the policy's encoder sees."""
     init: Path | None = None
     """Start from this SFT checkpoint instead of training round 0 (with ``sft_dataset``): lets methods share
     one round 0 per seed."""
@@ -139,22 +151,30 @@ def round_dir(out: Path, k: int) -> Path:
     return out / f"round-{k:03d}"
 
 
-def sim_recipe(recipe: str | Path | Recipe) -> Recipe:
-    """The recipe as the training loop records with it: no cameras (the state policy does not use them, and
-    rendering is most of the simulator's cost)."""
+def sim_recipe(recipe: str | Path | Recipe, camera: str | None = None) -> Recipe:
+    """The recipe as the training loop records with it: only the policy's camera, if any (rendering is most
+    of the simulator's cost), encoded as H.264 (fast; the policy sees a downsampled frame anyway)."""
+    from flowpro_data import profile
+    from flowpro_data.recipe import H264_VIDEO
+
     r = recipe if isinstance(recipe, Recipe) else load_recipe(recipe)
-    return dataclasses.replace(r, cameras={})
+    if camera is None:
+        return dataclasses.replace(r, cameras={})
+    topic = (r.cameras or {}).get(camera, profile.camera_topic(camera))
+    return dataclasses.replace(r, cameras={camera: topic}, video=H264_VIDEO)
 
 
 def new_policy(cfg: LoopConfig, sft: TupleSet) -> FlowPolicy:
     torch.manual_seed(cfg.seed)
     pcfg = PolicyConfig(state_dim=sft.state.shape[1], action_dim=sft.chosen.shape[2], horizon=sft.chosen.shape[1],
-                        hidden=cfg.hidden, depth=cfg.depth, n_execute=cfg.n_execute, relative_actions=True)
+                        hidden=cfg.hidden, depth=cfg.depth, n_execute=cfg.n_execute, relative_actions=True,
+                        camera=cfg.camera, image_size=cfg.image_size)
     return FlowPolicy(pcfg, **normalization_stats(sft, relative_actions=True))
 
 
 def record(path_dir: Path, recipe: Recipe, *, mode: str, episodes: int, seed: int, time_limit_s: float,
-           policy: ChunkPolicy | None = None) -> tuple[int, int]:
+           policy: Callable[[Any], ChunkPolicy] | None = None, resolution: tuple[int, int] = (96, 128)
+           ) -> tuple[int, int]:
     """Record ``episodes`` in session files of SESSION_EPISODES; returns (successes, interventions)."""
     from flowpro_data.sim import SimConfig, record_session
 
@@ -163,7 +183,8 @@ def record(path_dir: Path, recipe: Recipe, *, mode: str, episodes: int, seed: in
         path = path_dir / f"session-{s:03d}.mcap"
         n = min(SESSION_EPISODES, episodes - start)
         summary = record_session(path, SimConfig(seed=seed * 100 + s, episodes=n, mode=mode,  # type: ignore[arg-type]
-                                                 cameras=(), recipe=recipe, time_limit_s=time_limit_s), policy=policy)
+                                                 cameras=tuple(recipe.cameras or ()), resolution=resolution,
+                                                 recipe=recipe, time_limit_s=time_limit_s), policy=policy)
         successes += summary.successes
         interventions += summary.interventions
     return successes, interventions
@@ -186,7 +207,8 @@ class SimLoop:
         self.cfg = cfg
         self.echo = echo
         torch.set_num_threads(cfg.torch_threads)
-        self.recipe = sim_recipe(cfg.recipe)
+        self.recipe = sim_recipe(cfg.recipe, cfg.camera)
+        self.vision = CameraInput(cfg.camera, cfg.image_size) if cfg.camera else None
         from flowpro_data.sim.physics import BimanualSim
 
         self.sim = BimanualSim(self.recipe)
@@ -203,7 +225,8 @@ class SimLoop:
                     self.cfg.expert_episodes:
                 self.echo(f"round 0: recording {self.cfg.expert_episodes} expert demonstrations")
                 record(d / "logs", self.recipe, mode="expert", episodes=self.cfg.expert_episodes,
-                       seed=self.cfg.seed * 10 + 1, time_limit_s=self.cfg.time_limit_s)
+                       seed=self.cfg.seed * 10 + 1, time_limit_s=self.cfg.time_limit_s,
+                       resolution=self.cfg.camera_resolution)
             ingest(d / "logs", d / "dataset", self.recipe, self.cfg.workers)
         return d / "dataset"
 
@@ -216,7 +239,7 @@ class SimLoop:
         rec = RoundRecord(0, "sft")
         if not ckpt.exists():
             frames = read_policy_frames(self.sft_dataset())
-            sft = demonstration_tuples(frames, self.recipe.chunk_horizon)
+            sft = demonstration_tuples(frames, self.recipe.chunk_horizon, vision=self.vision)
             policy = new_policy(self.cfg, sft)
             self.echo(f"round 0: SFT on {len(sft)} demonstration frames, {self.cfg.sft_steps} steps")
             res = train_round(policy, None, {"sft": sft}, 0, self.cfg.train_config(0),
@@ -238,8 +261,9 @@ class SimLoop:
                 self.echo(f"round {k}: rolling out the round-{k - 1} policy for {cfg.rollout_episodes} episodes")
                 rec.rollout_successes, rec.interventions = record(
                     d / "logs", self.recipe, mode="rollout", episodes=cfg.rollout_episodes,
-                    seed=cfg.seed * 10 + 2 + k, time_limit_s=cfg.time_limit_s,
-                    policy=ChunkPolicy(policy, self.recipe.fps, self.sim.params.control_hz, seed=cfg.seed * 10 + k))
+                    seed=cfg.seed * 10 + 2 + k, time_limit_s=cfg.time_limit_s, resolution=cfg.camera_resolution,
+                    policy=lambda sim: ChunkPolicy.for_sim(policy, sim, self.recipe.fps, cfg.camera_resolution,
+                                                           seed=cfg.seed * 10 + k))
                 ingest(d / "logs", d / "dataset", self.recipe, cfg.workers)
             buffers = self.buffers(k, d / "dataset")
             rec.tuples = {b: len(v) for b, v in buffers.items()}
@@ -271,11 +295,11 @@ class SimLoop:
                 if "no interventions" not in str(exc):
                     raise
                 self.echo(f"round {k}: the operator did not intervene; training on earlier rounds and SFT data")
-                out = round_buffers(None, k, earlier=earlier, corrections_only=dagger)
+                out = round_buffers(None, k, earlier=earlier, corrections_only=dagger, vision=self.vision)
                 out["sft"] = demonstration_tuples(read_policy_frames(sft_root), self.recipe.chunk_horizon,
-                                                  self.cfg.stride)
+                                                  self.cfg.stride, vision=self.vision)
                 return out
-        return round_buffers(dataset, k, earlier=earlier, corrections_only=dagger)
+        return round_buffers(dataset, k, earlier=earlier, corrections_only=dagger, vision=self.vision)
 
     # ------------------------------------------------------------------------------------------ eval
     def evaluate(self, k: int, ckpt: Path) -> list[dict[str, object]]:
@@ -287,7 +311,8 @@ class SimLoop:
         policy, _ = load_checkpoint(ckpt)
         results: list[EvalResult] = []
         for ood in (False, True):
-            chunker = ChunkPolicy(policy, self.recipe.fps, self.sim.params.control_hz, seed=self.cfg.seed)
+            chunker = ChunkPolicy.for_sim(policy, self.sim, self.recipe.fps, self.cfg.camera_resolution,
+                                          seed=self.cfg.seed)
             results.append(evaluate(self.sim, chunker, self.cfg.eval_episodes, ood=ood, seed=10_000 + self.cfg.seed,
                                     time_limit_s=self.cfg.time_limit_s))
         evals = [r.as_dict() for r in results]
@@ -317,7 +342,9 @@ def offline_round(dataset: Path, round_k: int, init: Path, out: Path, tcfg: Trai
     policy, meta = load_checkpoint(init)
     corrections_only = tcfg.method == "dagger"
     sft_frames = read_policy_frames(sft) if sft is not None else None
-    buffers = round_buffers(dataset, round_k, corrections_only=corrections_only, sft_frames=sft_frames)
+    vision = CameraInput(policy.cfg.camera, policy.cfg.image_size) if policy.cfg.camera else None
+    buffers = round_buffers(dataset, round_k, corrections_only=corrections_only, sft_frames=sft_frames,
+                            vision=vision)
     width = next(iter(buffers.values())).state.shape[1]
     if width != policy.cfg.state_dim:
         raise FlowproError(f"{init} takes a {policy.cfg.state_dim}-dim input but {dataset}'s frames give {width} "

@@ -48,6 +48,8 @@ class TupleBatch:
     eps: Tensor
     ref_w: Tensor
     ref_l: Tensor
+    images: Tensor | None = None
+    """(B, 3, h, w) uint8 camera frames, for a policy that looks at a camera."""
 
 
 @dataclass(frozen=True)
@@ -62,7 +64,7 @@ def method_loss(model: FlowLossModel, batch: TupleBatch, method: str, w: LossWei
     """The training loss of ``method`` on ``batch`` (encoder once, one chunk pass for identical tuples)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
-    cond = model.encode(batch.state)
+    cond = model.encode(batch.state, batch.images)
     l_w = model.chunk_losses(cond, batch.chosen, batch.t, batch.eps).mean(1)
     if method in ("sft", "dagger"):
         return StepOutput(l_w.mean(), l_w, None, None)
@@ -87,14 +89,15 @@ def method_loss(model: FlowLossModel, batch: TupleBatch, method: str, w: LossWei
 
 @torch.no_grad()
 def reference_losses(ref: FlowLossModel, state: Tensor, chosen: Tensor, rejected: Tensor, identical: Tensor,
-                     t: Tensor, eps: Tensor, batch_size: int = 512) -> tuple[Tensor, Tensor]:
+                     t: Tensor, eps: Tensor, batch_size: int = 512, images: Tensor | None = None
+                     ) -> tuple[Tensor, Tensor]:
     """The frozen reference's l(s, a_w), l(s, a_l) for every tuple on its stored draws, computed once per
     round. Identical tuples get the same value for both, so their rewards cancel exactly."""
     ref_w = torch.empty(len(state))
     ref_l = torch.empty(len(state))
     for a in range(0, len(state), batch_size):
         sl = slice(a, a + batch_size)
-        cond = ref.encode(state[sl])
+        cond = ref.encode(state[sl], None if images is None else images[sl])
         ref_w[sl] = ref.chunk_losses(cond, chosen[sl], t[sl], eps[sl]).mean(1)
         ref_l[sl] = ref.chunk_losses(cond, rejected[sl], t[sl], eps[sl]).mean(1)
     ref_l = torch.where(identical, ref_w, ref_l)

@@ -29,12 +29,13 @@ import torch
 from torch import Tensor, nn
 
 from flowpro_data.train.losses import flow_matching_loss
+from flowpro_data.train.vision import ImageEncoder
 
 
 class FlowLossModel(Protocol):
     """What the losses and the trainer need from a flow-matching policy (see module docstring)."""
 
-    def encode(self, state: Tensor) -> Tensor: ...
+    def encode(self, state: Tensor, images: Tensor | None = None) -> Tensor: ...
 
     def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor) -> Tensor: ...
 
@@ -60,10 +61,18 @@ class PolicyConfig:
     which must be the same joints in the same order, as flowpro datasets have them). Absolute joint targets
     are almost a copy of the state; their offsets are small and centred, which a small head learns far
     faster. The chunk in and out of the policy stays absolute (dataset units) either way."""
+    camera: str | None = None
+    """A dataset camera the head also looks at (``vision.ImageEncoder``); None (default): state only."""
+    image_size: tuple[int, int] = (48, 64)
+    """(height, width) the camera frames are downsampled to."""
+    image_features: int = 64
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "image_size", tuple(int(x) for x in self.image_size))
         problems = [f"{k} must be >= 1, got {v}" for k, v in asdict(self).items()
-                    if k != "relative_actions" and int(v) < 1]
+                    if isinstance(v, int) and not isinstance(v, bool) and v < 1]
+        if min(self.image_size) < 8:
+            problems.append(f"image_size must be at least 8 x 8, got {self.image_size}")
         if self.relative_actions and self.state_dim < self.action_dim:
             problems.append(f"relative_actions needs state_dim >= action_dim, got {self.state_dim} < "
                             f"{self.action_dim}")
@@ -94,7 +103,9 @@ class FlowPolicy(nn.Module):
         self.register_buffer("state_std", torch.ones(S) if state_std is None else state_std.float().clamp_min(1e-3))
         self.register_buffer("action_mean", torch.zeros(A) if action_mean is None else action_mean.float())
         self.register_buffer("action_std", torch.ones(A) if action_std is None else action_std.float().clamp_min(1e-3))
-        self.encoder = nn.Sequential(nn.Linear(S, cfg.hidden), nn.SiLU(), nn.Linear(cfg.hidden, cfg.hidden))
+        self.image_encoder = ImageEncoder(cfg.image_size, cfg.image_features) if cfg.camera else None
+        n_in = S + (cfg.image_features if cfg.camera else 0)
+        self.encoder = nn.Sequential(nn.Linear(n_in, cfg.hidden), nn.SiLU(), nn.Linear(cfg.hidden, cfg.hidden))
         layers: list[nn.Module] = [nn.Linear(cfg.horizon * A + cfg.time_features + cfg.hidden, cfg.hidden), nn.SiLU()]
         for _ in range(cfg.depth - 1):
             layers += [nn.Linear(cfg.hidden, cfg.hidden), nn.SiLU()]
@@ -124,9 +135,15 @@ class FlowPolicy(nn.Module):
         return (chunk * self.action_std + self.action_mean) + self.action_offset(state)
 
     # ---------------------------------------------------------------------------------- FlowLossModel
-    def encode(self, state: Tensor) -> Tensor:
-        """Observation features (B, hidden) from raw states (B, S)."""
-        return self.encoder(self.normalize_state(state))
+    def encode(self, state: Tensor, images: Tensor | None = None) -> Tensor:
+        """Observation features (B, hidden) from raw states (B, S) and, for a camera policy, (B, 3, h, w)
+        uint8 frames."""
+        x = self.normalize_state(state)
+        if self.image_encoder is not None:
+            if images is None:
+                raise ValueError(f"this policy looks at camera {self.cfg.camera!r}: pass its frames")
+            x = torch.cat([x, self.image_encoder(images)], dim=-1)
+        return self.encoder(x)
 
     def velocity(self, cond: Tensor, a_t: Tensor, t: Tensor) -> Tensor:
         """v(a_t, t | s) for normalised a_t (N, H, A), t (N,), cond (N, hidden): (N, H, A)."""
@@ -144,10 +161,11 @@ class FlowPolicy(nn.Module):
 
     # ---------------------------------------------------------------------------------- sampling
     @torch.no_grad()
-    def sample(self, state: Tensor, noise: Tensor | None = None, steps: int | None = None) -> Tensor:
+    def sample(self, state: Tensor, noise: Tensor | None = None, steps: int | None = None,
+               images: Tensor | None = None) -> Tensor:
         """Action chunks (B, H, A) in dataset units by forward Euler from t = 0 (noise) to t = 1."""
         steps = steps or self.cfg.euler_steps
-        cond = self.encode(state)
+        cond = self.encode(state, images)
         B = state.shape[0]
         a = noise if noise is not None else torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=state.device)
         dt = 1.0 / steps

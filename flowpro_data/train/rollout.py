@@ -12,7 +12,9 @@ positions, recipe order) followed by ``observation.environment_state`` (the cube
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -21,6 +23,7 @@ from flowpro_data.sim import scene
 from flowpro_data.sim.episode import END_AFTER_SUCCESS_S
 from flowpro_data.sim.physics import BimanualSim, Observation
 from flowpro_data.train.policy import FlowPolicy
+from flowpro_data.train.vision import resize_rgb
 
 
 def policy_input(obs: Observation, with_environment: bool) -> np.ndarray:
@@ -43,7 +46,10 @@ class ChunkPolicy:
     """
 
     def __init__(self, policy: FlowPolicy, fps: int, control_hz: int, seed: int = 0, zero_noise: bool = False,
-                 joint_dim: int = 12) -> None:
+                 joint_dim: int = 12, render: Callable[[], np.ndarray] | None = None) -> None:
+        if policy.cfg.camera and render is None:
+            raise ValueError(f"the policy looks at camera {policy.cfg.camera!r}: pass render (ChunkPolicy.for_sim)")
+        self.render = render
         self.policy = policy.eval()
         self.fps = fps
         self.control_hz = control_hz
@@ -52,6 +58,22 @@ class ChunkPolicy:
         self.generator = torch.Generator().manual_seed(seed)
         self.chunks_sampled = 0
         self.reset()
+
+    @classmethod
+    def for_sim(cls, policy: FlowPolicy, sim: BimanualSim, fps: int, resolution: tuple[int, int] = (96, 128),
+                **kwargs: Any) -> ChunkPolicy:
+        """The adapter for one simulator; a camera policy renders its camera at ``resolution`` (as recorded)."""
+        render = None
+        if policy.cfg.camera:
+            from flowpro_data.sim.render import SceneRenderer
+
+            renderer = SceneRenderer(sim, (policy.cfg.camera,), resolution)
+            camera = policy.cfg.camera
+
+            def render() -> np.ndarray:
+                return renderer.render(camera)[:, :, ::-1]  # BGR -> RGB, as decoded from the videos
+
+        return cls(policy, fps, sim.params.control_hz, render=render, **kwargs)
 
     def reset(self) -> None:
         self._chunk: np.ndarray | None = None
@@ -64,7 +86,10 @@ class ChunkPolicy:
             state = torch.from_numpy(policy_input(observation, self.with_environment))[None]
             shape = (1, cfg.horizon, cfg.action_dim)
             noise = torch.zeros(shape) if self.zero_noise else torch.randn(shape, generator=self.generator)
-            self._chunk = self.policy.sample(state, noise=noise)[0].numpy().astype(np.float64)
+            images = None
+            if self.render is not None:
+                images = torch.from_numpy(resize_rgb(np.ascontiguousarray(self.render()), cfg.image_size))[None]
+            self._chunk = self.policy.sample(state, noise=noise, images=images)[0].numpy().astype(np.float64)
             self._t0_s = observation.t_s
             self.chunks_sampled += 1
             elapsed = 0.0

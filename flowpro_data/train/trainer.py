@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -81,9 +81,18 @@ class TupleSet:
     chosen: Tensor
     rejected: Tensor
     identical: Tensor
+    images: Tensor | None = None
+    """(N, 3, h, w) uint8 camera frames at the states, for a policy that looks at a camera."""
 
     def __len__(self) -> int:
         return int(self.state.shape[0])
+
+
+def concat_tuples(sets: Sequence[TupleSet]) -> TupleSet:
+    """Tuple sets laid end to end (frames kept only when every set has them)."""
+    images = [s.images for s in sets]
+    return TupleSet(*(torch.cat([getattr(s, f) for s in sets]) for f in ("state", "chosen", "rejected", "identical")),
+                    images=torch.cat(images) if all(i is not None for i in images) else None)  # type: ignore[arg-type]
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -128,8 +137,9 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
     order = [b for b in BUFFERS if b in buffers and len(buffers[b])]
     if not order:
         raise ValueError("no training tuples: every buffer is empty")
-    data = TupleSet(*(torch.cat([getattr(buffers[b], f) for b in order]) for f in ("state", "chosen", "rejected",
-                                                                                     "identical")))
+    data = concat_tuples([buffers[b] for b in order])
+    if policy.cfg.camera and data.images is None:
+        raise ValueError(f"the policy looks at camera {policy.cfg.camera!r} but the tuples carry no frames")
     g = torch.Generator().manual_seed(cfg.seed)
     N, H, A = data.chosen.shape
     t = torch.rand(N, cfg.k_draws, generator=g)
@@ -137,7 +147,8 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
     chosen_n = policy.normalize_actions(data.chosen, data.state)
     rejected_n = policy.normalize_actions(data.rejected, data.state)
     if reference is not None and cfg.method in PREFERENCE_METHODS:
-        ref_w, ref_l = reference_losses(reference, data.state, chosen_n, rejected_n, data.identical, t, eps)
+        ref_w, ref_l = reference_losses(reference, data.state, chosen_n, rejected_n, data.identical, t, eps,
+                                        images=data.images)
     else:
         ref_w = ref_l = torch.zeros(N)
     sampler = BatchMixSampler({b: len(buffers[b]) for b in order}, cfg.batch_size, max(round_k, 1), cfg.steps,
@@ -170,7 +181,7 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
         for step, idx in enumerate(steps, start=first_step):
             ix = torch.as_tensor(dist.shard(idx))
             batch = TupleBatch(data.state[ix], chosen_n[ix], rejected_n[ix], data.identical[ix], t[ix], eps[ix],
-                               ref_w[ix], ref_l[ix])
+                               ref_w[ix], ref_l[ix], None if data.images is None else data.images[ix])
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, cfg)
             out = method_loss(policy, batch, cfg.method, cfg.weights)

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import MiniPipeline
 from safetensors.torch import load_file
+from train_fixtures import MiniPipeline
 
 from flowpro_data.train.cli import main
 

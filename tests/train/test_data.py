@@ -6,7 +6,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-from conftest import MiniPipeline
+from train_fixtures import MiniPipeline
 
 from flowpro_data.errors import DatasetError
 from flowpro_data.pairs.build import pairs_path

@@ -1,0 +1,59 @@
+"""The optional camera input: frames of tuples come from the right video frames, and a camera policy trains
+end to end in the simulator loop (in miniature)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from flowpro_data.train.data import CameraInput, demonstration_tuples, read_policy_frames
+from flowpro_data.train.loop import LoopConfig, SimLoop
+from flowpro_data.train.policy import FlowPolicy, PolicyConfig
+from flowpro_data.train.vision import resize_rgb
+
+
+@pytest.fixture(scope="module")
+def camera_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("cam") / "run"
+    cfg = LoopConfig(out=out, method="rpro", rounds=1, expert_episodes=2, rollout_episodes=1, eval_episodes=1,
+                     sft_steps=8, round_steps=3, batch_size=8, time_limit_s=5.0, camera="top",
+                     camera_resolution=(48, 64), image_size=(24, 32), workers=1)
+    SimLoop(cfg, echo=lambda _m: None).run()
+    return out
+
+
+def test_tuple_frames_are_the_datasets_video_frames(camera_run: Path) -> None:
+    root = camera_run / "round-000" / "dataset"
+    frames = read_policy_frames(root)
+    tuples = demonstration_tuples(frames, 30, stride=7, vision=CameraInput("top", (24, 32)))
+    assert tuples.images is not None and tuples.images.shape == (len(tuples), 3, 24, 32)
+    ds = LeRobotDataset("flowpro/cam", root=root, video_backend="pyav")
+    episodes = sorted(frames.episode_start)
+    last_ep = episodes[-1]
+    n_last = frames.episode_length[last_ep]
+    i = len(tuples) - len(range(0, n_last, 7))  # the first tuple of the last episode
+    item = ds[frames.episode_start[last_ep]]
+    rgb = (item["observation.images.top"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    expected = resize_rgb(rgb, (24, 32)).astype(int)
+    assert np.abs(tuples.images[i].numpy().astype(int) - expected).mean() < 2.0
+    assert np.abs(tuples.images[i].numpy().astype(int) - tuples.images[0].numpy().astype(int)).mean() > 0.5
+
+
+def test_camera_policy_trains_and_runs_in_the_loop(camera_run: Path) -> None:
+    config = json.loads((camera_run / "round-001" / "checkpoint" / "config.json").read_text())
+    assert config["policy"]["camera"] == "top" and config["policy"]["image_size"] == [24, 32]
+    assert [e["n"] for e in json.loads((camera_run / "round-001" / "eval.json").read_text())] == [1, 1]
+
+
+def test_a_camera_policy_needs_frames() -> None:
+    policy = FlowPolicy(PolicyConfig(state_dim=3, action_dim=2, horizon=4, hidden=16, n_execute=2, camera="top",
+                                     image_size=(16, 16)))
+    with pytest.raises(ValueError, match="looks at camera 'top': pass its frames"):
+        policy.encode(torch.zeros(2, 3))
+    cond = policy.encode(torch.zeros(2, 3), torch.zeros(2, 3, 16, 16, dtype=torch.uint8))
+    assert cond.shape == (2, 16)
