@@ -24,7 +24,7 @@ from pathlib import Path
 from flowpro_data import __version__
 from flowpro_data.console import get_logger
 from flowpro_data.errors import DatasetError, UsageError
-from flowpro_data.ingest.run import staging_dir
+from flowpro_data.ingest.run import recover_swap, staging_dir
 
 log = get_logger("ingest.from_lerobot")
 
@@ -113,7 +113,7 @@ def run_from_lerobot(cfg: FromLerobotConfig) -> ImportReport:
     source_root, out = cfg.source, cfg.out
     _check_paths(source_root, out)
     stage = staging_dir(out)
-    _finish_interrupted_swap(out, stage)
+    recover_swap(out, stage)
     if out.exists() and not cfg.overwrite:
         raise DatasetError(f"output {out} exists; pass --overwrite to replace it")
     source = open_source(source_root)
@@ -152,16 +152,4 @@ def _check_paths(source: Path, out: Path) -> None:
     if src == dst or src in dst.parents or dst in src.parents:
         raise DatasetError(f"--out {out} overlaps the source dataset {source}; write the import to another "
                            "directory (the source is never modified)")
-
-
-def _finish_interrupted_swap(out: Path, stage: Path) -> None:
-    """Complete or undo a swap that a kill interrupted between its two renames (as flowpro-ingest does)."""
-    old = stage / "old"
-    if out.exists() or not old.exists():
-        return
-    if (stage / "READY").exists() and (stage / "dataset").exists():
-        os.replace(stage / "dataset", out)
-    else:
-        os.replace(old, out)
-    log.warning("recovered %s from an interrupted import", out)
 

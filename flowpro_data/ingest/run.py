@@ -123,8 +123,8 @@ def staging_dir(out: Path) -> Path:
     return out.parent / f".{out.name}.flowpro-staging"
 
 
-def _recover_swap(out: Path, stage: Path) -> None:
-    """Finish or undo a swap that a kill interrupted between its two renames."""
+def recover_swap(out: Path, stage: Path) -> None:
+    """Finish or undo a swap that a kill interrupted between its two renames (ingest and --from-lerobot)."""
     old = stage / "old"
     if out.exists() or not old.exists():
         return
@@ -132,7 +132,7 @@ def _recover_swap(out: Path, stage: Path) -> None:
         os.replace(stage / "dataset", out)
     else:
         os.replace(old, out)
-    log.warning("recovered %s from an interrupted ingest", out)
+    log.warning("recovered %s from an interrupted run", out)
 
 
 def _fingerprint(recipe: Recipe, video: VideoSettings, task: str | None) -> str:
@@ -144,7 +144,7 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
     """Ingest ``cfg.inputs`` into ``cfg.out``; raises only FlowproError (usage, output conflicts)."""
     out = cfg.out
     stage = staging_dir(out)
-    _recover_swap(out, stage)
+    recover_swap(out, stage)
     if out.exists() and not (cfg.append or cfg.overwrite):
         raise DatasetError(f"output {out} exists; pass --append to add to it or --overwrite to replace it")
     append = cfg.append and out.exists()

@@ -46,6 +46,23 @@ def read_info(root: Path) -> dict:
     return json.loads(path.read_text())
 
 
+def sorted_frames(files: list[Path], columns: list[str]) -> tuple[pa.Table, np.ndarray, np.ndarray, np.ndarray]:
+    """The frames of data files sorted by (episode_index, frame_index): the table, each row's episode, and
+    each episode's first row and length."""
+    table = pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
+    order = np.lexsort((table["frame_index"].to_numpy(), table["episode_index"].to_numpy()))
+    table = table.take(pa.array(order))
+    ep = table["episode_index"].to_numpy()
+    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
+    return table, ep, starts, np.diff(np.r_[starts, len(ep)])
+
+
+def column_matrix(table: pa.Table, name: str, dtype: type) -> np.ndarray:
+    """A fixed-size-list column as an (N, D) array."""
+    col = table[name].combine_chunks()
+    return np.asarray(col.flatten().to_numpy(zero_copy_only=False), dtype=dtype).reshape(len(col), -1)
+
+
 def read_frames(root: Path, *, require_interventions: bool) -> Frames:
     """Load the frames of ``root``; names every missing flowpro column when it was not ingested by flowpro."""
     info = read_info(root)
@@ -59,16 +76,10 @@ def read_frames(root: Path, *, require_interventions: bool) -> Frames:
         raise DatasetError(f"{root} was not ingested by flowpro-ingest: its frames lack {', '.join(missing)} "
                            f"(it has {', '.join(sorted(names))})")
     cols = [c for c in FRAME_COLUMNS if c in names]
-    table = pa.concat_tables([pq.read_table(f, columns=cols) for f in files])
-    order = np.lexsort((table["frame_index"].to_numpy(), table["episode_index"].to_numpy()))
-    table = table.take(pa.array(order))
-    ep = table["episode_index"].to_numpy()
-    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
-    lengths = np.diff(np.r_[starts, len(ep)])
+    table, ep, starts, lengths = sorted_frames(files, cols)
 
     def mat(name: str) -> np.ndarray:
-        col = table[name].combine_chunks()
-        return np.asarray(col.flatten().to_numpy(zero_copy_only=False), dtype=np.float64).reshape(len(col), -1)
+        return column_matrix(table, name, np.float64)
 
     feats = info["features"]
     return Frames(

@@ -27,6 +27,7 @@ from flowpro_data.errors import DatasetError
 from flowpro_data.keys import ACTION, OBS_ENV_STATE, OBS_STATE
 from flowpro_data.pairs.build import pairs_path
 from flowpro_data.pairs.chunks import held_slice
+from flowpro_data.pairs.dataset import column_matrix, sorted_frames
 from flowpro_data.train.trainer import TupleSet, concat_tuples
 from flowpro_data.train.vision import tuple_images
 
@@ -73,17 +74,10 @@ def read_policy_frames(root: Path) -> PolicyFrames:
     files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
     if not files:
         raise DatasetError(f"{root} has no data/chunk-*/file-*.parquet files")
-    table = pa.concat_tables([pq.read_table(f, columns=["episode_index", "frame_index", *keys, ACTION])
-                              for f in files])
-    order = np.lexsort((table["frame_index"].to_numpy(), table["episode_index"].to_numpy()))
-    table = table.take(pa.array(order))
-    ep = table["episode_index"].to_numpy()
-    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
-    lengths = np.diff(np.r_[starts, len(ep)])
+    table, ep, starts, lengths = sorted_frames(files, ["episode_index", "frame_index", *keys, ACTION])
 
     def mat(name: str) -> np.ndarray:
-        col = table[name].combine_chunks()
-        return np.asarray(col.flatten().to_numpy(zero_copy_only=False), dtype=np.float32).reshape(len(col), -1)
+        return column_matrix(table, name, np.float32)
 
     names = tuple(n for k in keys for n in (feats[k].get("names") or [f"{k}.{i}" for i in range(feats[k]["shape"][0])]))
     return PolicyFrames(root=root, fps=int(info["fps"]), state_names=names,
