@@ -82,10 +82,13 @@ def saddle_modes(agent: Agent, episodes_per_cell: int = 20, seed: int = 0) -> di
                     for i, e in enumerate(envs)])
     goal: list[str | None] = [None] * len(envs)
     live = np.ones(len(envs), dtype=bool)
+    first_move_y: np.ndarray | None = None
     while live.any():
         idx = np.flatnonzero(live)
         with torch.no_grad():
             actions = agent.act(torch.from_numpy(obs[idx]))[1].numpy()
+        if first_move_y is None:  # the policy's own action distribution at the saddle, before any feedback
+            first_move_y = np.round(np.clip(actions[:, 1], -1, 1))
         for k, i in enumerate(idx):
             o, _, terminated, truncated, info = envs[i].step(actions[k])
             obs[i] = o
@@ -96,9 +99,22 @@ def saddle_modes(agent: Agent, episodes_per_cell: int = 20, seed: int = 0) -> di
     per_cell = [Counter(goal[x * episodes_per_cell:(x + 1) * episodes_per_cell]) for x in range(GRID_SIZE)]
     both = [min(c["low"], c["high"]) >= 0.1 * episodes_per_cell for c in per_cell]
     n = len(goal)
+    assert first_move_y is not None
     return {"episodes": n, "low": counts["low"] / n, "high": counts["high"] / n, "none": counts[None] / n,
             "cells_reaching_both": float(np.mean(both)),
+            "first_move": {"down": float(np.mean(first_move_y < 0)), "stay": float(np.mean(first_move_y == 0)),
+                           "up": float(np.mean(first_move_y > 0))},
             "per_cell_high_share": [c["high"] / episodes_per_cell for c in per_cell]}
+
+
+def reanalyse_gridworld(res: dict[str, Any]) -> dict[str, Any]:
+    """Recompute the saddle statistics of the runs in ``res`` from their saved final policies."""
+    for row in res["runs"]:
+        run_dir = WORK / "gridworld" / f"{row['algo']}-seed{row['seed']}"
+        row["saddle"] = saddle_modes(load_agent(run_dir, row["algo"], TwoWallsGridWorld(), row["seed"]),
+                                     seed=row["seed"])
+        print(f"gridworld {row['algo']} seed {row['seed']}: saddle {row['saddle']}"[:200], flush=True)
+    return res
 
 
 def bench_gridworld(quick: bool) -> dict[str, Any]:
@@ -274,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
         ts = time.perf_counter()
         if section == "gridworld":
             results["gridworld"] = bench_gridworld(args.quick)
+        elif section == "gridworld-analysis":
+            results["gridworld"] = reanalyse_gridworld(results["gridworld"])
         elif section == "pendulum":
             results["pendulum"] = bench_pendulum(args.quick)
         elif section == "speed":
@@ -283,9 +301,11 @@ def main(argv: list[str] | None = None) -> int:
             if not ckpts:
                 print("sim: no --sft/--rpro checkpoints given; skipped", file=sys.stderr)
                 continue
-            results["sim"] = bench_sim(ckpts, args.sim_episodes, args.quick)
+            new = bench_sim(ckpts, args.sim_episodes, args.quick)
+            merged = {**results.get("sim", {}).get("checkpoints", {}), **new["checkpoints"]}
+            results["sim"] = {**new, "checkpoints": merged}
         else:
-            p.error(f"unknown section {section!r} (valid: gridworld, pendulum, speed, sim)")
+            p.error(f"unknown section {section!r} (valid: gridworld, gridworld-analysis, pendulum, speed, sim)")
         results.setdefault("section_wall_s", {})[section] = time.perf_counter() - ts
     print(f"total {time.perf_counter() - t0:.0f} s")
     target = RESULTS if not args.quick else WORK / "results-quick.json"

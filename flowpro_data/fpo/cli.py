@@ -91,6 +91,7 @@ class RunSummary:
 
     def text(self) -> str:
         ev = ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in self.final_eval.items())
+        ev = ev or "none (--eval-episodes 0)"
         return (f"flowpro-fpo: {self.iterations} iterations, {self.env_steps} environment steps in "
                 f"{self.train_time_s:.1f} s ({self.steps_per_s:.0f} steps/s)\n  final evaluation: {ev}\n"
                 f"  metrics {self.out / 'metrics.jsonl'}, policy {self.out / 'final' / 'policy'}, "
