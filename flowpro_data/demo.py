@@ -90,7 +90,9 @@ def main(argv: list[str] | None = None) -> int:
         print("\n== evaluation (success over unassisted episodes, fixed placements) ==\n" + success_table(records))
     print(f"\ndone in {time.perf_counter() - t0:.0f} s. Datasets (LeRobot v3.0): {out / 'datasets'}/rollouts, "
           f"{out / 'datasets'}/sft\nload one with: LeRobotDataset('flowpro/rollouts', root='{out}/datasets/rollouts')"
-          f"\nsee the pair: rerun {rrd}   (or: flowpro-view {out}/datasets/rollouts)")
+          f"\nsee the pair: rerun {rrd}   (or: flowpro-view {out}/datasets/rollouts)"
+          + ("" if args.no_train else f"\ntraining run: {out}/train (checkpoints, eval.json per round, metrics.jsonl, "
+             "rewards.png)"))
     return max(r.exit_code for r in reports.values())
 
 
