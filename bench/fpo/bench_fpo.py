@@ -26,7 +26,7 @@ import statistics
 import sys
 import time
 from collections import Counter
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -250,7 +250,7 @@ def sim_success(policy_path: Path, episodes: int, seed: int) -> dict[str, Any]:
     return res.as_dict()
 
 
-def bench_sim(checkpoints: dict[str, Path], episodes: int, quick: bool) -> dict[str, Any]:
+def bench_sim(checkpoints: dict[str, Path], episodes: int, quick: bool, label: str = "") -> dict[str, Any]:
     h, fpo, _ = preset("sim")
     if quick:
         h = replace(h, total_steps=256, rollout_steps=32, num_envs=2)
@@ -269,7 +269,8 @@ def bench_sim(checkpoints: dict[str, Path], episodes: int, quick: bool) -> dict[
                          "wall_s": time.perf_counter() - t0})
             print(f"sim {name} seed {seed}: success {before['success_rate']:.2f} -> {after['success_rate']:.2f}",
                   flush=True)
-        out["checkpoints"][name] = {"path": str(ckpt), "before": before, "fpo": rows}
+        out["checkpoints"][name + label] = {"path": str(ckpt), "before": before, "fpo": rows,
+                                            "harness": asdict(h), "fpo_args": asdict(fpo)}
     return out
 
 
@@ -279,6 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sft", type=Path, help="flowpro-train SFT checkpoint (sim section)")
     p.add_argument("--rpro", type=Path, help="flowpro-train RPRO checkpoint (sim section)")
     p.add_argument("--sim-episodes", type=int, default=50)
+    p.add_argument("--sim-label", default="", help="suffix of the checkpoint names in results.json")
     p.add_argument("--quick", action="store_true", help="tiny budgets, to check the script runs")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -301,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
             if not ckpts:
                 print("sim: no --sft/--rpro checkpoints given; skipped", file=sys.stderr)
                 continue
-            new = bench_sim(ckpts, args.sim_episodes, args.quick)
+            new = bench_sim(ckpts, args.sim_episodes, args.quick, args.sim_label)
             merged = {**results.get("sim", {}).get("checkpoints", {}), **new["checkpoints"]}
             results["sim"] = {**new, "checkpoints": merged}
         else:

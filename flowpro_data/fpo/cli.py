@@ -38,10 +38,11 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "fpo": {"ratio": "mean", "n_samples": 16},
             "ppo": {"learn_std": True, "init_std": 0.5}},
     # The bimanual simulator from a flowpro-train checkpoint: small, FPO++-style steps around the imitation
-    # policy (per-draw ratios, clip 0.05), a few epochs per batch. Not tuned: no trained checkpoints existed
-    # when this was written (bench/RESULTS.md).
+    # policy (per-draw ratios, clip 0.05), a few epochs per batch, and 5 critic-only iterations first. A first
+    # try without the warm-up and with lr 1e-4 made an SFT policy worse (bench/RESULTS.md).
     "sim": {"harness": {"total_steps": 10_240, "num_envs": 4, "rollout_steps": 64, "gamma": 0.99,
-                        "gae_lambda": 0.95, "epochs": 4, "minibatches": 4, "lr": 1e-4, "clip": 0.05},
+                        "gae_lambda": 0.95, "epochs": 4, "minibatches": 4, "lr": 3e-5, "clip": 0.05,
+                        "critic_warmup": 5},
             "fpo": {"ratio": "per_sample", "n_samples": 8}, "ppo": {}},
 }
 

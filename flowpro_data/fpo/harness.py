@@ -102,6 +102,9 @@ class HarnessArgs:
     """Rewards are multiplied by this before GAE (Pendulum's -16..0 per step likes 0.1)."""
     critic_hidden: int = 64
     """Width of the critic's hidden layers."""
+    critic_warmup: int = 0
+    """Iterations at the start that train only the critic (the policy loss is left out), so that a
+    pre-trained policy is not pushed around by the advantages of an untrained critic."""
     seed: int = 0
     """Seeds the environments, the torch generator and the network initialisation."""
 
@@ -110,6 +113,8 @@ class HarnessArgs:
         for k in ("total_steps", "num_envs", "rollout_steps", "epochs", "minibatches", "critic_hidden"):
             if getattr(self, k) < 1:
                 problems.append(f"{k} must be >= 1, got {getattr(self, k)}")
+        if self.critic_warmup < 0:
+            problems.append(f"critic_warmup must be >= 0, got {self.critic_warmup}")
         if self.minibatches > self.num_envs * self.rollout_steps:
             problems.append(f"minibatches ({self.minibatches}) cannot exceed the batch "
                             f"({self.num_envs} x {self.rollout_steps})")
@@ -250,7 +255,7 @@ class Trainer:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
                 pg = clipped_surrogate_loss(ratio, adv, a.clip)
                 vl = value_loss(self.critic(obs[mb]), ret_f[mb])
-                loss = pg + a.vf_coef * vl
+                loss = a.vf_coef * vl if self.iteration < a.critic_warmup else pg + a.vf_coef * vl
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(self.params, a.max_grad_norm)

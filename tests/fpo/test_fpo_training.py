@@ -95,3 +95,14 @@ def test_ppo_smoke() -> None:
     assert records[0]["std"] == pytest.approx(0.5**0.5)  # the fixed std of the GridWorld baseline
     assert records[-1]["std"] == records[0]["std"]
     assert evaluate(tr.agent, TwoWallsGridWorld, 100, seed=123).summary()["eval_success_rate"] >= 0.9
+
+
+def test_critic_warmup_leaves_the_policy_alone() -> None:
+    tr = trainer("fpo", critic_warmup=1, num_envs=2, rollout_steps=32, minibatches=2, epochs=2)
+    actor0 = [p.detach().clone() for p in tr.agent.actor.parameters()]
+    critic0 = [p.detach().clone() for p in tr.critic.parameters()]
+    tr.iterate()
+    assert all(torch.equal(a, b) for a, b in zip(actor0, tr.agent.actor.parameters(), strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(critic0, tr.critic.parameters(), strict=True))
+    tr.iterate()
+    assert not all(torch.equal(a, b) for a, b in zip(actor0, tr.agent.actor.parameters(), strict=True))
