@@ -4,7 +4,7 @@ Records policy rollouts with operator interventions and a few expert demonstrati
 into LeRobot v3.0 datasets, builds the round-1 preference pairs (with the demonstrations as SFT
 tuples), writes a Rerun recording of a pair, then runs ``flowpro-train`` in miniature: SFT on simulated
 demonstrations and one RPRO round (roll out, operator corrections, ingest, pairs, train), and prints the
-evaluation table. About 6 to 8 minutes on 2 cores.
+evaluation table. About 5 minutes on 2 cores.
 """
 
 from __future__ import annotations
