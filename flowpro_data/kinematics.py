@@ -846,12 +846,7 @@ def solve_ik(arm: ArmModel, p_world_target: FloatArray, R_world_target: FloatArr
     pushes further are frozen for that step, so solutions always respect the limits.
     """
     prm = params or IkParams()
-    if mode not in ("pose", "position"):
-        raise ValueError(f"unknown IK mode {mode!r}; valid: pose, position")
-    p_t = np.asarray(p_world_target, dtype=np.float64).reshape(-1, 3)
-    R_t = None if R_world_target is None else np.asarray(R_world_target, dtype=np.float64).reshape(-1, 3, 3)
-    if R_t is not None and len(R_t) != len(p_t):
-        raise ValueError(f"{len(p_t)} position targets but {len(R_t)} rotation targets")
+    p_t, R_t = _ik_inputs(arm, p_world_target, R_world_target, mode)
     q_prev = np.asarray(q_seed, dtype=np.float64).reshape(arm.n_joints)
     T = len(p_t)
     q_out = np.empty((T, arm.n_joints))

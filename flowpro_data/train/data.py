@@ -12,7 +12,6 @@ correction tuples, ``earlier`` = those of every earlier round, ``sft`` = the dem
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +26,7 @@ from flowpro_data.errors import DatasetError
 from flowpro_data.keys import ACTION, OBS_ENV_STATE, OBS_STATE
 from flowpro_data.pairs.build import pairs_path
 from flowpro_data.pairs.chunks import held_slice
-from flowpro_data.pairs.dataset import column_matrix, sorted_frames
+from flowpro_data.pairs.dataset import column_matrix, read_info, sorted_frames
 from flowpro_data.train.trainer import TupleSet, concat_tuples
 from flowpro_data.train.vision import tuple_images
 
@@ -62,10 +61,7 @@ class PolicyFrames:
 
 def read_policy_frames(root: Path) -> PolicyFrames:
     """Load state (+ environment state) and action columns of a dataset (no video is read)."""
-    info_path = root / "meta" / "info.json"
-    if not info_path.exists():
-        raise DatasetError(f"{root} is not a LeRobot dataset: {info_path} is missing")
-    info = json.loads(info_path.read_text())
+    info = read_info(root)
     feats = info["features"]
     missing = [k for k in (OBS_STATE, ACTION) if k not in feats]
     if missing:

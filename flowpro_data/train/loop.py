@@ -193,11 +193,11 @@ def record(path_dir: Path, recipe: Recipe, *, mode: str, episodes: int, seed: in
 def ingest(logs: Path, out: Path, recipe: Recipe, workers: int) -> None:
     from flowpro_data.ingest.run import IngestConfig, run_ingest
 
+    report_path = out.with_name(out.name + ".ingest-report.json")
     report = run_ingest(IngestConfig(inputs=(str(logs),), out=out, recipe=recipe, workers=workers,
-                                     report=out.with_name(out.name + ".ingest-report.json")))
+                                     report=report_path))
     if report.exit_code != 0:
-        raise DatasetError(f"ingesting {logs} failed or was partial; see {out.with_name(out.name)}"
-                           ".ingest-report.json\n" + report.summary())
+        raise DatasetError(f"ingesting {logs} failed or was partial; see {report_path}\n" + report.summary())
 
 
 class SimLoop:

@@ -25,6 +25,7 @@ from torch import Tensor, nn
 
 from flowpro_data.errors import DatasetError
 from flowpro_data.keys import camera_key
+from flowpro_data.pairs.dataset import read_info
 
 
 class ImageEncoder(nn.Module):
@@ -86,10 +87,7 @@ def tuple_images(root: Path, camera: str, episode_index: np.ndarray, frame_index
                  image_size: tuple[int, int]) -> Tensor:
     """(N, 3, h, w) uint8 frames of camera ``camera`` at the tuples' (episode, frame) states."""
     key = camera_key(camera)
-    info_path = root / "meta" / "info.json"
-    import json
-
-    info = json.loads(info_path.read_text())
+    info = read_info(root)
     if key not in info["features"]:
         cams = [k.split(".")[-1] for k, v in info["features"].items() if v.get("dtype") == "video"]
         raise DatasetError(f"{root} has no camera {camera!r}; its cameras: {', '.join(cams) or 'none'}")
