@@ -27,7 +27,7 @@ class LogError(FlowproError):
     """
 
     def __init__(self, message: str, *, path: str | None = None, topic: str | None = None) -> None:
-        where = ", ".join(p for p in (path and f"file {path}", topic and f"topic {topic}") if p)
+        where = ", ".join(p for p in (path and f"file {path}", topic and f"topic {clip(topic)}") if p)
         super().__init__(f"{where}: {message}" if where else message)
         self.path = path
         self.topic = topic
@@ -55,3 +55,23 @@ class JointNameError(LogError):
 
 class DatasetError(FlowproError):
     """An output or input dataset is missing, exists when it must not, or is inconsistent."""
+
+
+class OutputError(DatasetError):
+    """Writing the output failed (disk full, permissions): the run stops, finished work stays resumable."""
+
+
+QUOTE_LIMIT = 300
+"""At most this many characters of a value taken from an input are quoted in a message."""
+
+
+def clip(value: object, limit: int = QUOTE_LIMIT) -> str:
+    """``value`` as text for a message (``str``; ``repr`` for bytes), cut to ``limit`` characters.
+
+    Values come from logs and datasets a user does not control (a joint list of 10^6 names, a 50 MB
+    event): messages quote at most ``limit`` characters and say how long the whole value was.
+    """
+    text = repr(value) if isinstance(value, bytes) else str(value)
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text)} characters in all)"

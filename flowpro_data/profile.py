@@ -10,6 +10,7 @@ from typing import Any, Final, Literal
 
 import jsonschema
 
+from flowpro_data.errors import clip
 from flowpro_data.resources import load_schema
 
 PROFILE: Final = "flowpro-log/1"
@@ -128,7 +129,7 @@ def event_problem(payload: Any) -> str | None:
         return f"expected a JSON object, found {type(payload).__name__}"
     kind = payload.get("type")
     if kind not in EVENT_TYPES:
-        return f"unknown event type {kind!r}; valid types: {', '.join(EVENT_TYPES)}"
+        return f"unknown event type {clip(repr(kind))}; valid types: {', '.join(EVENT_TYPES)}"
     errors = list(_EVENT_VALIDATOR.iter_errors(payload))
     if not errors:
         return None
@@ -138,4 +139,4 @@ def event_problem(payload: Any) -> str | None:
     missing = [k for k in required if k not in payload]
     if missing:
         return f"{kind} event lacks {', '.join(missing)}"
-    return f"{kind} event has a field of the wrong type: {payload}"
+    return f"{kind} event has a field of the wrong type: {clip(payload)}"

@@ -23,6 +23,20 @@ DEFAULT_FPS = 30
 DEFAULT_TOLERANCE_S = 0.05
 DEFAULT_CHUNK_HORIZON = 30
 DEFAULT_RECIPE = "sim_bimanual"
+DEFAULT_MAX_CHUNK_BYTES = 256 * 2**20
+"""Largest MCAP chunk (decompressed) or record the ingest reads: 256 MiB, far above the 1-4 MiB chunks of
+the MCAP writers (rosbag2, foxglove, the mcap library) yet a bound on memory whatever a log declares."""
+DEFAULT_MAX_IMAGE_PIXELS = 7680 * 4320
+"""Largest camera image (width x height) the ingest decodes: 8K UHD, about 100 MB as BGR."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds on what one log may make the ingest allocate, checked against the sizes a log declares before
+    decompressing or decoding; an oversized chunk or frame is rejected alone (the rest of the log is kept)."""
+
+    max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES
+    max_image_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
 
 
 @dataclass(frozen=True)
@@ -105,6 +119,9 @@ class Topics:
     environment_state: tuple[str, ...] = ()
     """Optional JointState-typed topics of world state (a simulator's object poses), concatenated in order
     into ``observation.environment_state`` (lerobot's key for object state, as in pusht and aloha-sim)."""
+    require_cameras: bool = True
+    """False: a log may lack any of the recipe's cameras (the simulator records any subset of its cameras);
+    the cameras it has are taken and the missing ones are reported as a warning."""
 
 
 @dataclass(frozen=True)
@@ -125,6 +142,7 @@ class Recipe:
     arms: tuple[ArmSpec, ...] = ()
     alignment: AlignmentWeights = field(default_factory=AlignmentWeights)
     video: VideoSettings = field(default_factory=VideoSettings)
+    limits: Limits = field(default_factory=Limits)
     source: str | None = None
 
     @property
@@ -204,6 +222,7 @@ def recipe_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Recipe:
         state_joints=tuple(tp["state_joints"]) if "state_joints" in tp else None,
         action_joints=tuple(tp["action_joints"]) if "action_joints" in tp else None,
         environment_state=tuple(tp.get("environment_state", ())),
+        require_cameras=bool(tp.get("require_cameras", True)),
     )
     arms = []
     for a in raw.get("arms", []):
@@ -228,5 +247,6 @@ def recipe_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Recipe:
         takeover_negative_s=float(ds.get("takeover_negative_s", 1.0)), robot_type=raw.get("robot_type"),
         task=raw.get("task"), topics=topics,
         cameras=dict(raw["cameras"]) if "cameras" in raw else None, arms=tuple(arms),
-        alignment=AlignmentWeights(**raw.get("alignment", {})), video=video, source=source,
+        alignment=AlignmentWeights(**raw.get("alignment", {})), video=video,
+        limits=Limits(**raw.get("limits", {})), source=source,
     )

@@ -20,7 +20,7 @@ import numpy as np
 
 from flowpro_data import profile
 from flowpro_data.console import get_logger
-from flowpro_data.errors import FlowproError, LogError
+from flowpro_data.errors import FlowproError, LogError, OutputError, clip
 from flowpro_data.ingest.reader import Decoders, LogReader
 from flowpro_data.ingest.resample import (
     contiguous_runs,
@@ -38,7 +38,7 @@ from flowpro_data.ingest.segments import (
 )
 from flowpro_data.ingest.source import LogSource
 from flowpro_data.ingest.streams import IMAGE_SCHEMAS, LogStreams, collect_streams, image_bytes
-from flowpro_data.ingest.video import CameraEncoder, CameraJob
+from flowpro_data.ingest.video import CameraEncoder, CameraJob, writing
 from flowpro_data.recipe import Recipe, VideoSettings
 
 PART_JSON = "part.json"
@@ -75,7 +75,7 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
     t0 = time.perf_counter()
     part_dir.mkdir(parents=True, exist_ok=True)
     recipe = opts.recipe
-    reader = LogReader(source)
+    reader = LogReader(source, recipe.limits.max_chunk_bytes)
     streams = collect_streams(reader, recipe)
     warnings = list(streams.warnings)
     task = _default_task(opts, streams)
@@ -221,13 +221,15 @@ def _encode_videos(reader: LogReader, streams: LogStreams, pieces: list[_Piece],
     topic_to_cam: dict[str, str] = {}
     for cam in streams.cameras:
         job = CameraJob(cam.name, part_dir / f"{_safe(cam.name)}.mp4", opts.recipe.fps, cam.height, cam.width,
-                        opts.video, np.concatenate([p.cam_src[cam.name] for p in pieces]), bounds)
+                        opts.video, np.concatenate([p.cam_src[cam.name] for p in pieces]), bounds,
+                        max_pixels=opts.recipe.limits.max_image_pixels)
         encoders[cam.name] = CameraEncoder(job)
         topic_to_cam[cam.topic] = cam.name
     for enc in encoders.values():
         enc.start()
     decoders = Decoders(reader.source.name)
     seen = dict.fromkeys(topic_to_cam, 0)
+    error: BaseException | None = None
     try:
         for info, msg in reader.messages():
             name = topic_to_cam.get(info.topic)
@@ -239,9 +241,15 @@ def _encode_videos(reader: LogReader, streams: LogStreams, pieces: list[_Piece],
             if enc.wants(ordinal):
                 data, _ = image_bytes(decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data))
                 enc.put(ordinal, data)
-    finally:
-        for enc in encoders.values():
+    except BaseException as exc:  # stop every encoder before raising (a failed one raises from put)
+        error = exc
+    for enc in encoders.values():
+        try:
             enc.finish()
+        except BaseException as exc:
+            error = error or exc
+    if error is not None:
+        raise error
     out = []
     for name, enc in encoders.items():
         job = enc.job
@@ -284,8 +292,9 @@ def _save(part_dir: Path, source: LogSource, sha256: str, pieces: list[_Piece], 
         "lengths": np.asarray([len(p.t_ns) for p in pieces], dtype=np.int64),
     }
     tmp = part_dir / (PART_ARRAYS + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, part_dir / PART_ARRAYS)
+    with writing(tmp):
+        np.savez(tmp, **arrays)
+        os.replace(tmp, part_dir / PART_ARRAYS)
     record = {
         "source": source.name,
         "files": [str(f) for f in source.files],
@@ -304,8 +313,9 @@ def _save(part_dir: Path, source: LogSource, sha256: str, pieces: list[_Piece], 
         "seconds": round(seconds, 3),
     }
     tmp_json = part_dir / (PART_JSON + ".tmp")
-    tmp_json.write_text(json.dumps(record, indent=1))
-    os.replace(tmp_json, part_dir / PART_JSON)
+    with writing(tmp_json):
+        tmp_json.write_text(json.dumps(record, indent=1))
+        os.replace(tmp_json, part_dir / PART_JSON)
     return record
 
 
@@ -323,11 +333,16 @@ def build_part_safely(source: LogSource, sha: str, part_dir: Path, opts: IngestO
     """build_part that never raises: ("ok", record) or ("rejected", message). Runs in worker processes,
     which import only this module (no lerobot, no torch), so they start in a fraction of a second."""
     try:
+        with writing(part_dir):  # creating the part's directory
+            part_dir.mkdir(parents=True, exist_ok=True)
         return "ok", build_part(source, sha, part_dir, opts)
+    except OutputError:  # about the output, not the log: the whole ingest stops (the part is discarded)
+        shutil.rmtree(part_dir, ignore_errors=True)
+        raise
     except FlowproError as exc:
         shutil.rmtree(part_dir, ignore_errors=True)
         return "rejected", str(exc)
     except Exception as exc:  # malformed content that a decoder choked on: report, never crash
         shutil.rmtree(part_dir, ignore_errors=True)
         log.debug("unexpected error on %s:\n%s", source.name, traceback.format_exc())
-        return "rejected", str(LogError(f"unreadable content ({type(exc).__name__}: {exc})", path=source.name))
+        return "rejected", str(LogError(f"unreadable content ({type(exc).__name__}: {clip(exc)})", path=source.name))

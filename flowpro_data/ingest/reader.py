@@ -1,29 +1,47 @@
 """Read MCAP records robustly: chunk by chunk, recovering what precedes a truncation or a bad chunk.
 
 The indexed reader of the mcap package needs an intact summary section; a recording that crashed
-has none. This reader streams the file once in write order instead, decompresses and CRC-checks each
-chunk on its own, skips a corrupt chunk (saying which time range was lost) and stops at a truncation
-(saying where), so every readable message is kept. Reading is deterministic, so the ingest's two
-passes over a damaged file see exactly the same messages.
+has none. This reader walks the file's records once in write order instead (record framing per the
+MCAP specification, https://mcap.dev/spec: opcode u8, length u64, body), decompresses and CRC-checks
+each chunk on its own, skips a corrupt chunk (saying which time range was lost) and stops at a
+truncation (saying where), so every readable message is kept.
+
+Sizes a log declares are checked before anything is allocated: a record or chunk larger than
+``max_chunk_bytes`` (recipe ``limits.max_chunk_bytes``) is skipped alone, and decompression never
+produces more than the chunk declares. A record-length field that points past the end of the file
+or at something that is not a record is reported as "corrupt record at byte offset N"; reading
+resumes at the next chunk that passes its structure and CRC checks. Reading is deterministic, so the
+ingest's two passes over a damaged file see exactly the same messages.
 """
 
 from __future__ import annotations
 
 import json
+import struct
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
-from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+import lz4.frame
+import zstandard
+from mcap.opcode import Opcode
+from mcap.records import Channel, Message, Metadata, Schema
 from mcap_ros2.decoder import DecoderFactory
 
-from flowpro_data.errors import NotMcapError, SchemaError
+from flowpro_data.errors import NotMcapError, SchemaError, clip
 from flowpro_data.ingest.source import LogSource
+from flowpro_data.recipe import DEFAULT_MAX_CHUNK_BYTES
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEAD = struct.Struct("<BQ")
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, uncompressed crc, compression length
+_KNOWN_OPCODES = frozenset(int(o) for o in Opcode)
+_COMPRESSIONS = ("", "zstd", "lz4")
+_SLACK = 1 << 16
+"""A chunk record may exceed the chunk limit by this much (its header; incompressible data grows a little)."""
+_RESYNC_WINDOW = 1 << 22
 
 
 @dataclass(frozen=True)
@@ -45,10 +63,12 @@ class ReadProblems:
     warnings: list[str] = field(default_factory=list)
     truncated: bool = False
     corrupt_chunks: int = 0
+    corrupt_records: int = 0
+    oversized: int = 0
 
     @property
     def recovered(self) -> bool:
-        return self.truncated or self.corrupt_chunks > 0
+        return self.truncated or self.corrupt_chunks > 0 or self.corrupt_records > 0 or self.oversized > 0
 
 
 def check_mcap_file(path: Path) -> None:
@@ -62,11 +82,160 @@ def check_mcap_file(path: Path) -> None:
                            f"{MCAP_MAGIC!r}", path=str(path))
 
 
+class _CorruptError(Exception):
+    """A record body that does not parse (a length field points past its end)."""
+
+
+class _Body:
+    """Bounds-checked little-endian reads from one record body (the mcap package's reader reads short
+    silently, so a corrupt length inside a record would shift every later field)."""
+
+    def __init__(self, data: bytes | memoryview) -> None:
+        self.data = memoryview(data)
+        self.pos = 0
+
+    def take(self, n: int) -> memoryview:
+        if n < 0 or self.pos + n > len(self.data):
+            raise _CorruptError(f"a field of {n} bytes at {self.pos} runs past the record's end ({len(self.data)})")
+        out = self.data[self.pos:self.pos + n]
+        self.pos += n
+        return out
+
+    def u16(self) -> int:
+        return int(struct.unpack("<H", self.take(2))[0])
+
+    def u32(self) -> int:
+        return int(struct.unpack("<I", self.take(4))[0])
+
+    def u64(self) -> int:
+        return int(struct.unpack("<Q", self.take(8))[0])
+
+    def string(self) -> str:
+        try:
+            return str(self.take(self.u32()), "utf-8")
+        except UnicodeDecodeError as exc:
+            raise _CorruptError(f"a string is not UTF-8 ({exc})") from None
+
+    def bytes32(self) -> bytes:
+        return bytes(self.take(self.u32()))
+
+    def string_map(self) -> dict[str, str]:
+        body = _Body(self.take(self.u32()))
+        out = {}
+        while body.pos < len(body.data):
+            key = body.string()
+            out[key] = body.string()
+        return out
+
+
+def _parse_record(opcode: int, body: memoryview) -> Any:
+    """Schema, Channel, Message or Metadata from a record body; None for the other record types."""
+    b = _Body(body)
+    if opcode == Opcode.MESSAGE:
+        channel_id, sequence, log_time, publish_time = b.u16(), b.u32(), b.u64(), b.u64()
+        return Message(channel_id=channel_id, sequence=sequence, log_time=log_time, publish_time=publish_time,
+                       data=bytes(b.take(len(body) - b.pos)))
+    if opcode == Opcode.SCHEMA:
+        sid, name, encoding = b.u16(), b.string(), b.string()
+        return Schema(id=sid, name=name, encoding=encoding, data=b.bytes32())
+    if opcode == Opcode.CHANNEL:
+        cid, schema_id, topic, encoding = b.u16(), b.u16(), b.string(), b.string()
+        return Channel(id=cid, schema_id=schema_id, topic=topic, message_encoding=encoding, metadata=b.string_map())
+    if opcode == Opcode.METADATA:
+        name = b.string()
+        return Metadata(name=name, metadata=b.string_map())
+    return None
+
+
+@dataclass(frozen=True)
+class _ChunkHead:
+    """The fixed fields of a chunk record, read before its data (which may be large or a bomb)."""
+
+    start_ns: int
+    end_ns: int
+    uncompressed_size: int
+    uncompressed_crc: int
+    compression: str
+    data_offset: int
+    """Where the compressed records start, from the record's start (opcode byte)."""
+    data_length: int
+
+
+def _chunk_head(head: bytes, record_length: int) -> _ChunkHead | None:
+    """Parse a chunk header from the first bytes of the record (opcode and length included); None unless its
+    fields are consistent with each other and with the record length."""
+    fixed = _RECORD_HEAD.size + _CHUNK_HEAD.size
+    if len(head) < fixed:
+        return None
+    start, end, usize, crc, clen = _CHUNK_HEAD.unpack_from(head, _RECORD_HEAD.size)
+    if clen > 16 or len(head) < fixed + clen + 8:
+        return None
+    try:
+        compression = head[fixed:fixed + clen].decode("ascii")
+    except UnicodeDecodeError:
+        return None
+    (data_length,) = struct.unpack_from("<Q", head, fixed + clen)
+    body_used = _CHUNK_HEAD.size + clen + 8 + data_length
+    if compression not in _COMPRESSIONS or start > end or body_used > record_length:
+        return None
+    return _ChunkHead(start, end, usize, crc, compression, fixed + clen + 8, data_length)
+
+
+def _decompress(head: _ChunkHead, data: bytes) -> bytes:
+    """The chunk's records, never more than the size it declares (a lying header cannot make a bomb)."""
+    limit = head.uncompressed_size
+    if head.compression == "zstd":
+        reader = zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True)
+        parts, got = [], 0
+        while got <= limit:
+            block = reader.read(limit + 1 - got)
+            if not block:
+                break
+            parts.append(block)
+            got += len(block)
+        out = b"".join(parts)
+    elif head.compression == "lz4":
+        out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=limit + 1)
+    else:
+        out = data
+    if len(out) > limit:
+        raise _CorruptError(f"it decompresses to more than the {limit} bytes it declares")
+    if len(out) < limit:
+        raise _CorruptError(f"it decompresses to {len(out)} bytes, not the {limit} it declares")
+    if head.uncompressed_crc and zlib.crc32(out) != head.uncompressed_crc:
+        raise _CorruptError("CRC mismatch")
+    return out
+
+
+def _chunk_records(data: bytes) -> list[tuple[int, Any]]:
+    """(offset in the chunk, record) for each Schema, Channel and Message of decompressed chunk data."""
+    view = memoryview(data)
+    out = []
+    pos = 0
+    while pos < len(view):
+        if pos + _RECORD_HEAD.size > len(view):
+            raise _CorruptError(f"corrupt record at byte offset {pos} of the decompressed chunk (cut header)")
+        opcode, length = _RECORD_HEAD.unpack_from(view, pos)
+        body_start = pos + _RECORD_HEAD.size
+        if length > len(view) - body_start:
+            raise _CorruptError(f"corrupt record at byte offset {pos} of the decompressed chunk: its length field "
+                           f"says {length} bytes, {len(view) - body_start} remain")
+        try:
+            record = _parse_record(opcode, view[body_start:body_start + length])
+        except _CorruptError as exc:
+            raise _CorruptError(f"corrupt record at byte offset {pos} of the decompressed chunk ({exc})") from None
+        if record is not None:
+            out.append((pos, record))
+        pos = body_start + length
+    return out
+
+
 class LogReader:
     """Streams the messages of a log source; collects channels, metadata and read problems."""
 
-    def __init__(self, source: LogSource) -> None:
+    def __init__(self, source: LogSource, max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES) -> None:
         self.source = source
+        self.max_chunk_bytes = max_chunk_bytes
         for path in source.files:
             check_mcap_file(path)
         self.channels: dict[tuple[int, int], ChannelInfo] = {}
@@ -81,41 +250,155 @@ class LogReader:
 
     def _file_messages(self, file_index: int, path: Path) -> Iterator[tuple[ChannelInfo, Message]]:
         schemas: dict[int, Schema] = {}
-        with open(path, "rb") as stream:
-            reader = StreamReader(stream, emit_chunks=True, record_size_limit=1 << 31)
-            records = reader.records
+        with open(path, "rb") as f:
+            size = f.seek(0, 2)
+            for record in self._summary_records(f, size):  # channels survive the loss of their chunk
+                self._handle(file_index, record, schemas)
+            pos = len(MCAP_MAGIC)
+            resync_from: int | None = None  # the offset of a corrupt record while looking for the next chunk
             while True:
-                offset = stream.tell()
-                try:
-                    record = next(records)
-                except StopIteration:
+                if resync_from is not None:
+                    found = self._next_chunk(f, pos, size)
+                    if found is None:
+                        self._lost_tail(path, resync_from, size)
+                        return
+                    self.problems.warnings.append(
+                        f"file {path}: corrupt record at byte offset {resync_from}; skipped "
+                        f"{found - resync_from} bytes to the next intact chunk at byte {found} and read on")
+                    pos, resync_from = found, None
+                if pos == size:
+                    self._truncated(path, pos, "the file ends without the MCAP data end record")
                     return
-                except (McapError, EOFError, ValueError, OSError, MemoryError, KeyError) as exc:
-                    self._truncated(path, offset, exc)
+                f.seek(pos)
+                head = f.read(_RECORD_HEAD.size + _CHUNK_HEAD.size + 16 + 8)
+                if len(head) < _RECORD_HEAD.size:
+                    self._truncated(path, pos, f"a record header is cut after {len(head)} bytes")
                     return
-                except Exception as exc:  # struct.error and friends from a cut record
-                    self._truncated(path, offset, exc)
-                    return
-                if isinstance(record, Chunk):
-                    try:
-                        inner = breakup_chunk(record, validate_crc=True)
-                    except Exception as exc:
-                        self.problems.corrupt_chunks += 1
-                        self.problems.warnings.append(
-                            f"file {path}: corrupt chunk at byte {offset} ({type(exc).__name__}: {exc}); "
-                            f"messages logged between {record.message_start_time} and "
-                            f"{record.message_end_time} ns were lost, the rest was kept")
+                opcode, length = _RECORD_HEAD.unpack_from(head)
+                end = pos + _RECORD_HEAD.size + length
+                if opcode not in _KNOWN_OPCODES and opcode < 0x80:
+                    self.problems.corrupt_records += 1
+                    resync_from, pos = pos, pos + 1
+                    continue
+                if end > size:
+                    # a cut record at the end of a crashed recording, or a corrupt length field
+                    found = self._next_chunk(f, pos + 1, size)
+                    if found is None:
+                        self._truncated(path, pos, f"a record declares {length} bytes, {size - pos - 9} remain")
+                        return
+                    self.problems.corrupt_records += 1
+                    self.problems.warnings.append(
+                        f"file {path}: corrupt record at byte offset {pos}: its length field says {length} bytes, "
+                        f"past the end of the file ({size} bytes); skipped {found - pos} bytes to the next intact "
+                        f"chunk at byte {found} and read on")
+                    pos = found
+                    continue
+                if opcode == Opcode.CHUNK:
+                    chunk = _chunk_head(head, length)
+                    if chunk is None:
+                        self.problems.corrupt_records += 1
+                        resync_from, pos = pos, pos + 1
                         continue
-                    for item in inner:
-                        msg = self._handle(file_index, item, schemas)
-                        if msg is not None:
-                            yield msg
-                else:
+                    yield from self._chunk(f, file_index, path, pos, chunk, schemas)
+                    pos = end
+                    continue
+                if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                    return
+                if opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA):
+                    if length > self.max_chunk_bytes:
+                        self._oversized(path, pos, f"a record of {length} bytes (opcode {opcode:#04x})")
+                        pos = end
+                        continue
+                    f.seek(pos + _RECORD_HEAD.size)
+                    try:
+                        record = _parse_record(opcode, memoryview(f.read(length)))
+                    except _CorruptError:
+                        self.problems.corrupt_records += 1
+                        resync_from, pos = pos, pos + 1
+                        continue
                     msg = self._handle(file_index, record, schemas)
                     if msg is not None:
                         yield msg
-                    if isinstance(record, (DataEnd, Footer)):
-                        return
+                pos = end  # other records (indexes, attachments, statistics) are not needed: skip unread
+
+    def _chunk(self, f: IO[bytes], file_index: int, path: Path, pos: int, chunk: _ChunkHead,
+               schemas: dict[int, Schema]) -> Iterator[tuple[ChannelInfo, Message]]:
+        lost = f"messages logged between {chunk.start_ns} and {chunk.end_ns} ns were lost, the rest was kept"
+        if chunk.uncompressed_size > self.max_chunk_bytes or chunk.data_length > self.max_chunk_bytes + _SLACK:
+            self._oversized(path, pos, f"a chunk of {max(chunk.uncompressed_size, chunk.data_length)} bytes "
+                            f"(logged between {chunk.start_ns} and {chunk.end_ns} ns)")
+            return
+        f.seek(pos + chunk.data_offset)
+        try:
+            records = _chunk_records(_decompress(chunk, f.read(chunk.data_length)))
+        except Exception as exc:  # _CorruptError, or what a decompressor says of bad data
+            self.problems.corrupt_chunks += 1
+            why = clip(exc) if isinstance(exc, _CorruptError) else f"{type(exc).__name__}: {clip(exc)}"
+            self.problems.warnings.append(f"file {path}: corrupt chunk at byte {pos} ({why}); {lost}")
+            return
+        for _, record in records:
+            msg = self._handle(file_index, record, schemas)
+            if msg is not None:
+                yield msg
+
+    def _summary_records(self, f: IO[bytes], size: int) -> list[Any]:
+        """The Schema and Channel records of the summary section, when the file ends with an intact footer
+        (a CRC-checked summary); [] otherwise (a crashed recording has none)."""
+        tail = len(MCAP_MAGIC) + _RECORD_HEAD.size + 20
+        if size < len(MCAP_MAGIC) + tail:
+            return []
+        f.seek(size - tail)
+        footer = f.read(tail)
+        if footer[-len(MCAP_MAGIC):] != MCAP_MAGIC or _RECORD_HEAD.unpack_from(footer) != (Opcode.FOOTER, 20):
+            return []
+        summary_start, offset_start, crc = struct.unpack_from("<QQI", footer, _RECORD_HEAD.size)
+        footer_at = size - tail
+        summary_end = offset_start or footer_at
+        if not len(MCAP_MAGIC) <= summary_start <= summary_end <= footer_at or summary_start == 0:
+            return []
+        if footer_at - summary_start > self.max_chunk_bytes:
+            return []
+        f.seek(summary_start)
+        section = f.read(footer_at - summary_start)
+        if crc and zlib.crc32(section + footer[:_RECORD_HEAD.size + 16]) != crc:
+            return []
+        out = []
+        try:
+            for _, record in _chunk_records(section[:summary_end - summary_start]):
+                if isinstance(record, (Schema, Channel)):
+                    out.append(record)
+        except _CorruptError:
+            return []
+        return out
+
+    def _next_chunk(self, f: IO[bytes], start: int, size: int) -> int | None:
+        """The offset of the first chunk record at or after ``start`` whose header is consistent, that fits in
+        the file and whose data decompresses to its declared size and CRC; None when there is none."""
+        window = start
+        while window < size:
+            f.seek(window)
+            buf = f.read(_RESYNC_WINDOW + 64)
+            i = 0
+            while (i := buf.find(b"\x06", i)) >= 0 and i < _RESYNC_WINDOW:
+                at = window + i
+                head = buf[i:i + 64]
+                i += 1
+                if len(head) < _RECORD_HEAD.size:
+                    return None
+                (length,) = struct.unpack_from("<Q", head, 1)
+                if at + _RECORD_HEAD.size + length > size:
+                    continue
+                chunk = _chunk_head(head, length)
+                if chunk is None or chunk.uncompressed_size > self.max_chunk_bytes:
+                    continue
+                f.seek(at + chunk.data_offset)
+                try:
+                    _chunk_records(_decompress(chunk, f.read(chunk.data_length)))
+                except Exception:  # not a chunk after all: keep looking
+                    continue
+                return at
+            window += _RESYNC_WINDOW
+        return None
 
     def _handle(self, file_index: int, record: Any, schemas: dict[int, Schema]
                 ) -> tuple[ChannelInfo, Message] | None:
@@ -136,11 +419,23 @@ class LogReader:
             self.metadata[record.name] = dict(record.metadata)
         return None
 
-    def _truncated(self, path: Path, offset: int, exc: BaseException) -> None:
+    def _truncated(self, path: Path, offset: int, why: str) -> None:
         self.problems.truncated = True
         self.problems.warnings.append(
-            f"file {path}: truncated or unreadable from byte {offset} ({type(exc).__name__}); "
+            f"file {path}: truncated or unreadable from byte {offset} ({why}); "
             "recovered the messages before the break (a crash while recording?)")
+
+    def _lost_tail(self, path: Path, offset: int, size: int) -> None:
+        self.problems.truncated = True
+        self.problems.warnings.append(
+            f"file {path}: corrupt record at byte offset {offset}; no intact chunk follows, so the last "
+            f"{size - offset} bytes were lost (the messages before it were kept)")
+
+    def _oversized(self, path: Path, offset: int, what: str) -> None:
+        self.problems.oversized += 1
+        self.problems.warnings.append(
+            f"file {path}: skipped {what} at byte {offset}: more than the limit of {self.max_chunk_bytes} bytes "
+            "(recipe limits.max_chunk_bytes); the rest was kept")
 
     def topics(self) -> list[str]:
         """The topics seen so far (after a full pass: all topics of the log)."""
@@ -164,21 +459,23 @@ class Decoders:
             decoder: Callable[[bytes], Any] = json.loads
         elif info.message_encoding == "cdr" and info.schema_encoding == "ros2msg":
             if info.schema_name not in expected:
-                raise SchemaError(f"schema {info.schema_name!r} is not supported here; expected "
+                raise SchemaError(f"schema {clip(repr(info.schema_name))} is not supported here; expected "
                                   f"{' or '.join(expected)}", path=self._path, topic=info.topic)
             schema = Schema(id=info.key[1], name=info.schema_name, encoding=info.schema_encoding,
                             data=info.schema_data)
             try:
                 decoder = self._factory.decoder_for("cdr", schema)  # type: ignore[assignment]
             except Exception as exc:
-                raise SchemaError(f"cannot parse the ROS 2 message definition of {info.schema_name!r}: {exc}",
+                raise SchemaError(f"cannot parse the ROS 2 message definition of {clip(repr(info.schema_name))}: "
+                                  f"{clip(exc)}",
                                   path=self._path, topic=info.topic) from exc
             if decoder is None:
-                raise SchemaError(f"no decoder for {info.schema_name!r}", path=self._path, topic=info.topic)
+                raise SchemaError(f"no decoder for {clip(repr(info.schema_name))}", path=self._path,
+                                  topic=info.topic)
         else:
             raise SchemaError(
-                f"unknown message encoding {info.message_encoding!r} with schema encoding "
-                f"{info.schema_encoding!r} (schema {info.schema_name!r}); supported: cdr with ros2msg "
-                "schemas, or json", path=self._path, topic=info.topic)
+                f"unknown message encoding {clip(repr(info.message_encoding))} with schema encoding "
+                f"{clip(repr(info.schema_encoding))} (schema {clip(repr(info.schema_name))}); supported: cdr "
+                "with ros2msg schemas, or json", path=self._path, topic=info.topic)
         self._cache[info.key] = decoder
         return decoder

@@ -8,11 +8,15 @@ reader never sees a half-written dataset. Inputs are only ever opened for readin
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import hashlib
 import json
 import logging
 import os
 import shutil
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
@@ -21,9 +25,11 @@ from typing import Any
 
 from flowpro_data import __version__
 from flowpro_data.console import get_logger, progress
-from flowpro_data.errors import DatasetError, UsageError
+from flowpro_data.errors import QUOTE_LIMIT, DatasetError, FlowproError, OutputError, UsageError, clip
 from flowpro_data.ingest.part import IngestOptions, build_part_safely, load_part
 from flowpro_data.ingest.source import LogSource, discover_logs
+from flowpro_data.ingest.video import os_cause
+from flowpro_data.keys import FLOWPRO_META_PATH
 from flowpro_data.recipe import H264_VIDEO, VIDEO_CODECS, Recipe, VideoSettings, inferred_recipe, load_recipe
 
 log = get_logger("ingest")
@@ -135,6 +141,106 @@ def recover_swap(out: Path, stage: Path) -> None:
     log.warning("recovered %s from an interrupted run", out)
 
 
+MESSAGE_LIMIT = 8 * QUOTE_LIMIT
+"""A backstop: no warning or error line of the report is longer (values in it are clipped already)."""
+LOCK_NAME = "lock"
+"""The staging directory's lock file: holds the pid of the ingest writing the dataset."""
+
+
+def is_flowpro_dataset(path: Path) -> bool:
+    """True when ``path`` is a dataset flowpro wrote (LeRobot meta/info.json and flowpro's own metadata)."""
+    return (path / "meta" / "info.json").is_file() and (path / FLOWPRO_META_PATH).is_file()
+
+
+def check_output(out: Path, inputs: list[Path], *, append: bool, overwrite: bool) -> None:
+    """Refuse an --out that would lose data: an input inside it, or --overwrite/--append of something that is
+    not a flowpro dataset (an empty directory may be overwritten). Inputs are never modified."""
+    dst = out.resolve()
+    for path in inputs:
+        src = path.resolve()
+        if src == dst or dst in src.parents:
+            raise DatasetError(f"input {path} lies inside --out {out}; write the dataset to another directory "
+                               "(inputs are never modified or deleted)")
+    if not out.exists() and not out.is_symlink():
+        return
+    if not (append or overwrite):
+        raise DatasetError(f"output {out} exists; pass --append to add to it or --overwrite to replace it")
+    if out.is_dir() and not out.is_symlink() and is_flowpro_dataset(out):
+        return
+    if overwrite and out.is_dir() and not out.is_symlink() and not any(out.iterdir()):
+        return
+    what = "a file" if out.is_file() else "a symbolic link" if out.is_symlink() else "a directory"
+    raise DatasetError(f"refusing to {'overwrite' if overwrite else 'append to'} {out}: it is {what}, not a "
+                       f"flowpro dataset (no meta/info.json and {FLOWPRO_META_PATH}); delete it yourself or "
+                       "choose another --out")
+
+
+@contextlib.contextmanager
+def staging_lock(out: Path, stage: Path) -> Iterator[None]:
+    """Hold the lock of ``stage`` (the staging directory of ``out``) for one run.
+
+    The lock file holds the writer's pid under an exclusive flock, which the kernel drops when the process
+    dies, so a stale lock of a dead pid is simply taken over. A second run fails fast naming the pid. On
+    release the lock file is removed while still held, and a run that locked a removed file retries.
+    """
+    while True:
+        stage.mkdir(parents=True, exist_ok=True)
+        path = stage / LOCK_NAME
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EACCES):
+                raise
+            with contextlib.suppress(OSError):
+                pid = path.read_text().strip()
+                raise DatasetError(f"another flowpro-ingest is writing {out} (pid {pid or '?'}); wait for it "
+                                   f"to finish (its lock: {path})") from None
+            raise DatasetError(f"another flowpro-ingest is writing {out}; wait for it to finish") from None
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)  # locked a lock file that its holder removed on release: lock the new one
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+        with contextlib.suppress(OSError):
+            stage.rmdir()  # only when the run left nothing to resume
+        os.close(fd)
+
+
+def clear_staging(stage: Path) -> None:
+    """Remove everything in ``stage`` but its lock (the caller holds it; the lock goes on release)."""
+    if not stage.is_dir():
+        return
+    for child in stage.iterdir():
+        if child.name == LOCK_NAME:
+            continue
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child, ignore_errors=True)
+        else:
+            child.unlink(missing_ok=True)
+
+
+def _drop_half_built(stage: Path) -> None:
+    """Free the space of a dataset whose assembly failed (unless it was complete and only the swap is left)."""
+    if not (stage / "READY").exists():
+        shutil.rmtree(stage / "dataset", ignore_errors=True)
+
+
+def _stopped(stage: Path) -> str:
+    return (f"; the ingest stopped and the dataset was not changed. Finished logs are kept in {stage}: fix the "
+            "cause and rerun the same command to resume")
+
+
 def _fingerprint(recipe: Recipe, video: VideoSettings, task: str | None) -> str:
     blob = json.dumps([repr(recipe), repr(video), task, __version__], sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -144,9 +250,22 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
     """Ingest ``cfg.inputs`` into ``cfg.out``; raises only FlowproError (usage, output conflicts)."""
     out = cfg.out
     stage = staging_dir(out)
+    with staging_lock(out, stage):
+        try:
+            return _run_locked(cfg, out, stage)
+        except OSError as exc:  # an output write failed: stop, keep the finished parts to resume from
+            _drop_half_built(stage)
+            raise OutputError(f"cannot write {exc.filename or stage}: {os_cause(exc)}{_stopped(stage)}") from exc
+        except OutputError as exc:
+            _drop_half_built(stage)
+            raise OutputError(f"{exc}{_stopped(stage)}") from exc
+
+
+def _run_locked(cfg: IngestConfig, out: Path, stage: Path) -> IngestReport:
     recover_swap(out, stage)
-    if out.exists() and not (cfg.append or cfg.overwrite):
-        raise DatasetError(f"output {out} exists; pass --append to add to it or --overwrite to replace it")
+    sources = discover_logs(list(cfg.inputs))
+    check_output(out, [Path(p) for p in cfg.inputs] + [f for s in sources for f in s.files],
+                 append=cfg.append, overwrite=cfg.overwrite)
     append = cfg.append and out.exists()
     if isinstance(cfg.recipe, Recipe):
         recipe = cfg.recipe
@@ -163,8 +282,6 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
             raise DatasetError(f"{out} has {info['fps']} fps but the recipe {recipe.name} resamples to "
                                f"{recipe.fps} fps; append with the recipe the dataset was built with")
     opts = IngestOptions(recipe=recipe, video=video, task=cfg.task)
-    sources = discover_logs(list(cfg.inputs))
-    stage.mkdir(parents=True, exist_ok=True)
     fingerprint = _fingerprint(recipe, video, cfg.task)
     fp_path = stage / "settings.txt"
     if not fp_path.exists() or fp_path.read_text() != fingerprint:
@@ -181,7 +298,7 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
     seen: dict[str, str] = {}
     for source in progress(sources, desc="hashing logs", unit="log"):
         sha = source.sha256()
-        rep = LogReport(source.name, "pending", sha256=sha)
+        rep = LogReport(source.name, "pending", sha256=sha, warnings=list(source.warnings))
         reports.append(rep)
         if sha in known:
             rep.status = "skipped"
@@ -209,8 +326,12 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
     if cfg.workers > 1 and len(pending) > 1:
         with ProcessPoolExecutor(max_workers=min(cfg.workers, len(pending)), mp_context=get_context("spawn")) as pool:
             futures = {pool.submit(build_part_safely, s, sha, d, opts): i for i, s, sha, d in pending}
-            for fut in progress(futures, desc="ingesting logs", total=len(futures), unit="log"):
-                results[futures[fut]] = fut.result()
+            try:
+                for fut in progress(futures, desc="ingesting logs", total=len(futures), unit="log"):
+                    results[futures[fut]] = fut.result()
+            except FlowproError:  # an output error in a worker: start no further log
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
     else:
         for i, source, sha, part_dir in progress(pending, desc="ingesting logs", unit="log"):
             log.info("ingesting %s", source.name)
@@ -222,18 +343,18 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
         status, value = results[i]
         rep = reports[i]
         if status == "rejected":
-            rep.status, rep.errors = "rejected", [value]
+            rep.status, rep.errors = "rejected", [clip(value, MESSAGE_LIMIT)]
             continue
         rep.status = value["status"]
-        rep.warnings += value["warnings"]
-        rep.errors += value["errors"]
+        rep.warnings += [clip(w, MESSAGE_LIMIT) for w in value["warnings"]]
+        rep.errors += [clip(e, MESSAGE_LIMIT) for e in value["errors"]]
         rep.counts = value["counts"]
         rep.seconds = value["seconds"]
         ok_parts.append((i, part_dir, value))
 
     if ok_parts:
         _assemble(out, stage, ok_parts, reports, report, recipe, video, append, cfg)
-    shutil.rmtree(stage, ignore_errors=True)  # every part is accounted for: nothing left to resume
+    clear_staging(stage)  # every part is accounted for: nothing left to resume
     if cfg.report is not None:
         cfg.report.parent.mkdir(parents=True, exist_ok=True)
         cfg.report.write_text(report.to_json())

@@ -16,12 +16,15 @@ import cv2
 import numpy as np
 
 from flowpro_data import profile
-from flowpro_data.errors import JointNameError, MissingTopicError
+from flowpro_data.errors import JointNameError, MissingTopicError, clip
 from flowpro_data.ingest.reader import ChannelInfo, Decoders, LogReader
-from flowpro_data.recipe import Recipe
+from flowpro_data.recipe import DEFAULT_MAX_IMAGE_PIXELS, Recipe
 
 JOINT_STATE_SCHEMAS = (profile.SCHEMA_JOINT_STATE,)
 IMAGE_SCHEMAS = (profile.SCHEMA_COMPRESSED_IMAGE,)
+IMAGE_LIKE_SCHEMAS = (profile.SCHEMA_COMPRESSED_IMAGE, profile.SCHEMA_JSON_COMPRESSED_IMAGE, "sensor_msgs/msg/Image",
+                      "foxglove.RawImage", "foxglove_msgs/msg/CompressedImage", "foxglove_msgs/msg/RawImage")
+"""Schemas of image topics: one that no camera takes is named in a warning rather than ignored silently."""
 
 
 @dataclass
@@ -34,6 +37,7 @@ class TopicCounts:
     non_monotonic_t: int = 0
     non_finite: int = 0
     corrupt: int = 0
+    oversized: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -129,19 +133,87 @@ def image_bytes(msg: Any) -> tuple[bytes, str]:
     return bytes(data or b""), fmt
 
 
-def looks_like_image(data: bytes) -> bool:
-    """A cheap integrity check: JPEG SOI..EOI markers or the PNG signature."""
-    if data[:2] == b"\xff\xd8":
-        return data.rstrip(b"\x00")[-2:] == b"\xff\xd9"
-    return data[:8] == b"\x89PNG\r\n\x1a\n"
-
-
-def decode_image_bgr(data: bytes) -> np.ndarray | None:
-    """Decode JPEG/PNG bytes to a BGR uint8 (H, W, 3) array, or None when corrupt."""
-    arr = np.frombuffer(data, dtype=np.uint8)
-    if arr.size == 0:
+def cdr_image_payload(data: bytes | memoryview) -> memoryview | None:
+    """The ``data`` field of a CDR sensor_msgs/CompressedImage without decoding (or copying) the message:
+    header stamp, frame_id, format, then the uint8[] payload; None when the layout does not hold."""
+    view = memoryview(data)
+    if len(view) < 4 or view[0] != 0 or view[1] not in (0, 1):
         return None
-    img = cv2.imdecode(arr, cv2.IMREAD_COLOR)
+    order = "<" if view[1] == 1 else ">"
+    body = view[4:]
+    pos = 8  # int32 sec, uint32 nanosec
+    for _ in range(2):  # frame_id, format: uint32 length (with the NUL), then the bytes
+        pos = (pos + 3) & ~3
+        if pos + 4 > len(body):
+            return None
+        (n,) = struct.unpack_from(order + "I", body, pos)
+        pos += 4 + n
+    pos = (pos + 3) & ~3
+    if pos + 4 > len(body):
+        return None
+    (n,) = struct.unpack_from(order + "I", body, pos)
+    pos += 4
+    if pos + n > len(body):
+        return None
+    return body[pos:pos + n]
+
+
+_JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def image_declared_size(data: bytes | memoryview) -> tuple[int, int] | None:
+    """(height, width) as a JPEG (its SOF marker) or PNG (its IHDR chunk) header declares it, read without
+    decoding, so a frame can be refused before it allocates; None when no such header is found."""
+    view = memoryview(data)
+    if view[:8] == _PNG_SIGNATURE:
+        if len(view) < 24 or view[12:16] != b"IHDR":
+            return None
+        width, height = struct.unpack_from(">II", view, 16)
+        return (height, width) if height and width else None
+    if view[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 4 <= len(view):
+        if view[pos] != 0xFF:
+            return None
+        marker = view[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            pos += 2
+            continue
+        if marker in (0xD9, 0xDA):  # end of image, or scan data before any frame header
+            return None
+        (length,) = struct.unpack_from(">H", view, pos + 2)
+        if marker in _JPEG_SOF:
+            if length < 7 or pos + 9 > len(view):
+                return None
+            height, width = struct.unpack_from(">HH", view, pos + 5)
+            return (height, width) if height and width else None
+        pos += 2 + length
+    return None
+
+
+def looks_like_image(data: bytes | memoryview) -> bool:
+    """A cheap integrity check: JPEG SOI..EOI markers (trailing zero padding allowed) or the PNG signature."""
+    view = memoryview(data)
+    if view[:2] == b"\xff\xd8":
+        end = len(view)
+        while end > 0 and view[end - 1] == 0:
+            end -= 1
+        return end >= 4 and view[end - 2:end] == b"\xff\xd9"
+    return view[:8] == _PNG_SIGNATURE
+
+
+def decode_image_bgr(data: bytes, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray | None:
+    """Decode JPEG/PNG bytes to a BGR uint8 (H, W, 3) array, or None when corrupt or when its header declares
+    more than ``max_pixels`` pixels (checked before decoding: a 2 KB PNG may claim 30000x30000)."""
+    size = image_declared_size(data) if len(data) else None
+    if size is None or size[0] * size[1] > max_pixels:
+        return None
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
     return img if img is not None and img.ndim == 3 else None
 
 
@@ -162,7 +234,10 @@ class _CamAcc:
     ordinal: list[int] = field(default_factory=list)
     n_seen: int = 0
     last_t: int = -1
-    shape: tuple[int, int] | None = None
+    checked: bool = False
+    """The channel's schema was checked by decoding one message in full."""
+    sizes: dict[tuple[int, int], int] = field(default_factory=dict)
+    """(height, width) -> how many kept frames declare it; the most common one sizes the video."""
 
 
 def camera_topics(recipe: Recipe, topics: list[str]) -> dict[str, str]:
@@ -210,22 +285,35 @@ def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
             c = counts.setdefault(topic, TopicCounts())
             c.received += 1
             acc = cams.setdefault(topic, _CamAcc(name, topic))
-            _add_camera_frame(acc, decoders, info, msg, c, path, warnings)
+            _add_camera_frame(acc, decoders, info, msg, c, path, warnings, recipe.limits.max_image_pixels)
     warnings = reader.problems.warnings + warnings
     topics = reader.topics()
-    _require_topics(recipe, topics, path, cams)
-    state = [_finish_joint(joints[t], recipe, path) for t in recipe.topics.state]
-    action = [_finish_joint(joints[t], recipe, path) for t in recipe.topics.action]
+    try:
+        warnings += _require_topics(recipe, topics, path, cams)
+        state = [_finish_joint(joints[t], recipe, path) for t in recipe.topics.state]
+        action = [_finish_joint(joints[t], recipe, path) for t in recipe.topics.action]
+    except MissingTopicError as exc:  # say why, when the reader lost part of the file
+        if not reader.problems.warnings:
+            raise
+        raise MissingTopicError(f"{exc}; reading the file: {reader.problems.warnings[0]}") from None
+    untaken = sorted({i.topic for i in reader.channels.values()
+                      if i.schema_name in IMAGE_LIKE_SCHEMAS and i.topic not in cams})
+    if untaken:
+        where = ("the recipe's [cameras] table" if recipe.cameras is not None
+                 else "/camera/NAME/compressed topics (or a recipe's [cameras] table)")
+        warnings.append(f"file {path}: image topic(s) {clip(', '.join(untaken))} taken by no camera and ignored; "
+                        f"cameras come from {where}")
     state = _ordered(state, recipe.expected_state_joints, "state", path)
     action = _ordered(action, recipe.expected_action_joints, "action", path)
     environment = [_finish_joint(joints[t], recipe, path) for t in recipe.topics.environment_state if t in topics]
     cameras = []
     for topic, acc in cams.items():
-        if acc.shape is None:
-            warnings.append(f"file {path}, topic {topic}: no decodable image; camera {acc.name!r} skipped")
+        if not acc.sizes:
+            warnings.append(f"file {path}, topic {topic}: no decodable image; camera {clip(repr(acc.name))} skipped")
             continue
+        height, width = max(acc.sizes, key=acc.sizes.__getitem__)  # the most common size; ties: the first
         cameras.append(CameraIndex(acc.name, topic, np.asarray(acc.t, dtype=np.int64),
-                                   np.asarray(acc.ordinal, dtype=np.int64), acc.shape[0], acc.shape[1]))
+                                   np.asarray(acc.ordinal, dtype=np.int64), height, width))
     cameras.sort(key=lambda c: c.name)
     for topic, c in counts.items():
         bad = c.duplicate_t + c.non_monotonic_t
@@ -236,6 +324,9 @@ def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
             warnings.append(f"file {path}, topic {topic}: dropped {c.non_finite} message(s) holding NaN or inf")
         if c.corrupt:
             warnings.append(f"file {path}, topic {topic}: dropped {c.corrupt} corrupt or undecodable message(s)")
+        if c.oversized > 1:
+            warnings.append(f"file {path}, topic {topic}: dropped {c.oversized} frame(s) larger than "
+                            f"{recipe.limits.max_image_pixels} pixels in all")
     return LogStreams(state=state, action=action, cameras=cameras, environment=environment, events=events,
                       topics=topics,
                       metadata=reader.metadata, counts=counts, warnings=warnings,
@@ -265,8 +356,8 @@ def _add_joint_state(acc: _JointAcc, decoders: Decoders, info: ChannelInfo, msg:
         acc.names = names
     elif names != acc.names:
         if sorted(names) != sorted(acc.names):
-            raise JointNameError(f"joint names changed mid-log from {list(acc.names)} to {list(names)}",
-                                 path=path, topic=acc.topic)
+            raise JointNameError(f"joint names changed mid-log from {clip(list(acc.names))} to "
+                                 f"{clip(list(names))}", path=path, topic=acc.topic)
         order = {n: i for i, n in enumerate(names)}
         position = [position[order[n]] for n in acc.names]
     t = sensor_time_ns(decoded, msg.log_time)
@@ -283,47 +374,39 @@ def _add_joint_state(acc: _JointAcc, decoders: Decoders, info: ChannelInfo, msg:
 
 
 def _add_camera_frame(acc: _CamAcc, decoders: Decoders, info: ChannelInfo, msg: Any, c: TopicCounts,
-                      path: str, warnings: list[str]) -> None:
+                      path: str, warnings: list[str], max_pixels: int) -> None:
+    """Index one camera message: its sensor time and the size its image header declares (no decoding).
+    A frame without a JPEG/PNG header is corrupt; one declaring more than ``max_pixels`` is dropped alone."""
     ordinal = acc.n_seen
     acc.n_seen += 1
     t = -1
-    payload: bytes | None = None
+    payload: bytes | memoryview | None = None
     if info.message_encoding == "cdr" and info.schema_name in IMAGE_SCHEMAS:
         t = cdr_image_stamp_ns(msg.data, msg.log_time)
-    if t < 0 or acc.shape is None:
+        payload = cdr_image_payload(msg.data)
+    if t < 0 or payload is None or not acc.checked:
         decoded = decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data)
         payload, _fmt = image_bytes(decoded)
         t = sensor_time_ns(decoded, msg.log_time)
-    if payload is None and info.message_encoding == "cdr":
-        payload_ok = _cdr_payload_looks_ok(msg.data)
-    else:
-        payload_ok = payload is not None and looks_like_image(payload)
-    if not payload_ok:
+        acc.checked = True
+    size = image_declared_size(payload) if looks_like_image(payload) else None
+    if size is None:
         c.corrupt += 1
         return
-    if acc.shape is None:
-        img = decode_image_bgr(payload) if payload is not None else None
-        if img is None:
-            c.corrupt += 1
-            return
-        acc.shape = (int(img.shape[0]), int(img.shape[1]))
+    if size[0] * size[1] > max_pixels:
+        c.oversized += 1
+        if c.oversized == 1:
+            warnings.append(f"file {path}, topic {acc.topic}: frame stamped {t} ns declares "
+                            f"{size[0]}x{size[1]} pixels, more than the limit of {max_pixels} (recipe "
+                            "limits.max_image_pixels); dropped it without decoding")
+        return
     if not _advance(acc.last_t, t, c):
         return
     acc.last_t = t
     acc.t.append(t)
     acc.ordinal.append(ordinal)
+    acc.sizes[size] = acc.sizes.get(size, 0) + 1
     c.kept += 1
-
-
-def _cdr_payload_looks_ok(data: bytes) -> bool:
-    """SOI/EOI check on the uint8[] tail of a CDR CompressedImage without a full decode."""
-    if data[:2] == b"\x00\x01":
-        # the image payload is the last field: its bytes end the message (modulo padding)
-        tail = data.rstrip(b"\x00")
-        if tail[-2:] == b"\xff\xd9":
-            return b"\xff\xd8" in data[:256]
-        return b"\x89PNG" in data[:256]
-    return True
 
 
 def _event(info: ChannelInfo, msg: Any) -> RawEvent:
@@ -353,9 +436,9 @@ def _ordered(series: list[JointSeries], expected: tuple[str, ...] | None, role: 
         missing = [n for n in expected if n not in found]
         extra = [n for n in found if n not in expected]
         raise JointNameError(
-            f"{role} joint names do not match the recipe. recipe: {list(expected)}; log: {found}"
-            + (f"; missing: {missing}" if missing else "") + (f"; unexpected: {extra}" if extra else ""),
-            path=path, topic=",".join(s.topic for s in series))
+            f"{role} joint names do not match the recipe. recipe: {clip(list(expected))}; log: {clip(found)}"
+            + (f"; missing: {clip(missing)}" if missing else "") + (f"; unexpected: {clip(extra)}" if extra else ""),
+            path=path, topic=clip(",".join(s.topic for s in series)))
     out: list[JointSeries] = []
     offset = 0
     for s in series:
@@ -369,12 +452,19 @@ def _ordered(series: list[JointSeries], expected: tuple[str, ...] | None, role: 
     return out
 
 
-def _require_topics(recipe: Recipe, topics: list[str], path: str, cams: dict[str, _CamAcc]) -> None:
+def _require_topics(recipe: Recipe, topics: list[str], path: str, cams: dict[str, _CamAcc]) -> list[str]:
+    """Raise MissingTopicError for a missing required topic; returns warnings for optional cameras left out."""
     required = [*recipe.topics.state, *recipe.topics.action]
-    if recipe.cameras is not None:
-        required += list(recipe.cameras.values())
+    cameras = recipe.cameras or {}
+    if recipe.topics.require_cameras:
+        required += list(cameras.values())
     missing = [t for t in required if t not in topics]
     if missing:
         raise MissingTopicError(
-            f"required topic(s) {', '.join(missing)} missing; the file has: {', '.join(topics) or 'no topics'}",
-            path=path, topic=missing[0])
+            f"required topic(s) {clip(', '.join(missing))} missing; the file has: "
+            f"{clip(', '.join(topics) or 'no topics')}", path=path, topic=clip(missing[0]))
+    absent = [n for n, t in cameras.items() if t not in topics]
+    if absent:
+        return [f"file {path}: no topic for camera(s) {', '.join(absent)} of recipe {recipe.name!r}; the log's "
+                "episodes have no such camera (the recipe sets topics.require_cameras = false)"]
+    return []

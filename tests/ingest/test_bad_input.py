@@ -22,6 +22,7 @@ from mcap.writer import Writer
 
 from flowpro_data.ingest.cli import main as ingest_main
 from flowpro_data.ingest.run import staging_dir
+from flowpro_data.recipe import resolve_recipe_path
 
 S = 1_000_000_000
 
@@ -104,7 +105,10 @@ def test_corrupt_chunk_is_skipped_and_the_rest_kept(tmp_path: Path) -> None:
 def test_missing_topic_lists_the_topics_the_file_has(tmp_path: Path) -> None:
     log = tmp_path / "a.mcap"
     write_log(log, LogSpec(cameras=("top",)))
-    code, rep = run(tmp_path, log, extra=("--recipe", "sim_bimanual"))
+    recipe = tmp_path / "strict.toml"  # the simulator's recipe, with its cameras required
+    recipe.write_text(resolve_recipe_path("sim_bimanual").read_text().replace("require_cameras = false",
+                                                                             "require_cameras = true"))
+    code, rep = run(tmp_path, log, extra=("--recipe", str(recipe)))
     assert code == 2
     err = rep["logs"][0]["errors"][0]
     assert err.startswith(f"file {log}, topic /camera/left_wrist/compressed: required topic(s) "

@@ -179,8 +179,14 @@ def test_existing_output_is_refused_unless_append_or_overwrite(logs: Path, tmp_p
     assert ingest_main([str(logs / "a.mcap"), "--out", str(out), "-q"]) == 2
     assert "exists; pass --append to add to it or --overwrite to replace it" in capsys.readouterr().err
     assert (out / "keep.txt").exists()
-    assert ingest_main([str(logs / "a.mcap"), "--out", str(out), "--overwrite", "-q"]) == 0
-    assert not (out / "keep.txt").exists() and load(out).num_episodes == 4
+    # --overwrite replaces a flowpro dataset only, never a directory of other files (issue 11, item 1)
+    assert ingest_main([str(logs / "a.mcap"), "--out", str(out), "--overwrite", "-q"]) == 2
+    assert "it is a directory, not a flowpro dataset" in capsys.readouterr().err
+    assert (out / "keep.txt").read_text() == "x"
+    (out / "keep.txt").unlink()
+    assert ingest_main([str(logs / "a.mcap"), "--out", str(out), "--overwrite", "-q"]) == 0  # empty: allowed
+    assert ingest_main([str(logs / "a.mcap"), "--out", str(out), "--overwrite", "-q"]) == 0  # a dataset
+    assert load(out).num_episodes == 4
 
 
 def test_parallel_workers_give_the_same_dataset(logs: Path, dataset: Path, tmp_path: Path) -> None:
