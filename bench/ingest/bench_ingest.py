@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from baselines import encode_only, prepare_encode_only
 from measure import run_measured
 
+from flowpro_data.dataset import read_info
 from flowpro_data.recipe import VideoSettings, inferred_recipe
 from flowpro_data.sim.session import SimConfig, record_session
 
@@ -42,7 +43,7 @@ def make_log(path: Path, seconds: float, seed: int) -> dict:
 
 
 def frames_of(dataset: Path) -> int:
-    return json.loads((dataset / "meta" / "info.json").read_text())["total_frames"]
+    return read_info(dataset)["total_frames"]
 
 
 def ingest(logs: list[Path], out: Path, *extra: str) -> dict:

@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 import psutil
 
+from flowpro_data.dataset import read_frames, read_interventions
 from flowpro_data.pairs.align import ArmPoses, nearest_on
 from flowpro_data.pairs.build import BuildConfig, build_pairs
-from flowpro_data.pairs.dataset import read_frames
 from flowpro_data.pairs.robot import RobotKinematics
 from flowpro_data.recipe import load_recipe
 
@@ -143,7 +143,7 @@ def main() -> int:
         print("alignment", res["alignment"], flush=True)
 
     ds = simulated_dataset(args.interventions, args.work)
-    n_iv = len(__import__("pyarrow.parquet", fromlist=["x"]).read_table(ds / "meta" / "interventions.parquet"))
+    n_iv = read_interventions(ds).num_rows
     runs = []
     for _ in range(args.repeat):
         runs.append(timed_build(ds, args.workers))

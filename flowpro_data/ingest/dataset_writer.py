@@ -29,13 +29,17 @@ from flowpro_data import __version__, profile
 from flowpro_data.errors import DatasetError
 from flowpro_data.keys import (  # noqa: F401 (re-exported: the names of contract 2)
     ACTION,
+    CHUNK_FILE_GLOB,
+    DATA_DIR,
     FLOWPRO_META_PATH,
+    INFO_PATH,
     INTERVENTION_INDEX,
     INTERVENTIONS_PATH,
     OBS_ENV_STATE,
     OBS_IMAGES_PREFIX,
     OBS_STATE,
     PHASE,
+    VIDEO_DIR,
     camera_key,
 )
 from flowpro_data.recipe import Recipe, VideoSettings
@@ -123,8 +127,8 @@ class DatasetAssembler:
                                                       robot_type=recipe.robot_type, root=root, use_videos=True)
             self.features = self.meta.features
         self.hf_features = get_hf_features_from_features(self.features)
-        self.next_data_file = len(list((root / "data").glob("chunk-*/file-*.parquet")))
-        self.next_video_file = {k: len(list((root / "videos" / k).glob("chunk-*/file-*.mp4")))
+        self.next_data_file = len(list((root / DATA_DIR).glob(CHUNK_FILE_GLOB + ".parquet")))
+        self.next_video_file = {k: len(list((root / VIDEO_DIR / k).glob(CHUNK_FILE_GLOB + ".mp4")))
                                 for k in self.meta.video_keys}
         self.flowpro_meta = self._load_flowpro_meta()
         self.interventions = self._load_interventions()
@@ -292,8 +296,8 @@ def link_or_copy(src: Path, dst: Path) -> None:
 def prepare_append_copy(existing: Path, staging_root: Path) -> None:
     """A staging copy of an existing dataset: meta/ copied (it is rewritten), data and videos hard-linked
     (never modified: new frames go to new files), so the original stays intact until the swap."""
-    if not (existing / "meta" / "info.json").exists():
-        raise DatasetError(f"{existing} is not a LeRobot dataset (no meta/info.json); cannot --append")
+    if not (existing / INFO_PATH).exists():
+        raise DatasetError(f"{existing} is not a LeRobot dataset (no {INFO_PATH}); cannot --append")
     for src in existing.rglob("*"):
         rel = src.relative_to(existing)
         dst = staging_root / rel

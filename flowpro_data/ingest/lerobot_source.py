@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from flowpro_data.errors import DatasetError
-from flowpro_data.keys import INTERVENTION_INDEX, PHASE
+from flowpro_data.keys import CHUNK_FILE_GLOB, EPISODES_DIR, INFO_PATH, INTERVENTION_INDEX, PHASE
 
 INTERVENTION_COLUMNS: dict[str, str] = {
     "intervention": "dagger",
@@ -92,7 +92,7 @@ class LerobotSource:
 
 def open_source(root: Path) -> LerobotSource:
     """Read and check the source's metadata; every referenced data and video file must exist."""
-    info_path = root / "meta" / "info.json"
+    info_path = root / INFO_PATH
     if not root.is_dir():
         raise DatasetError(f"source dataset {root} does not exist or is not a directory")
     if not info_path.exists():
@@ -183,9 +183,9 @@ def _read_tasks(root: Path) -> tuple[str, ...]:
 
 
 def _read_episodes(root: Path, info: dict[str, Any]) -> tuple[SourceEpisode, ...]:
-    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    files = sorted((root / EPISODES_DIR).glob(CHUNK_FILE_GLOB + ".parquet"))
     if not files:
-        raise DatasetError(f"{root} is not a complete LeRobot dataset: no meta/episodes/chunk-*/file-*.parquet")
+        raise DatasetError(f"{root} is not a complete LeRobot dataset: no {EPISODES_DIR}/{CHUNK_FILE_GLOB}.parquet")
     features = info["features"]
     video_keys = [k for k, f in features.items() if f["dtype"] == "video"]
     stats_keys = [k for k, f in features.items() if f["dtype"] in STATS_REUSED_DTYPES]
@@ -206,7 +206,7 @@ def _read_episodes(root: Path, info: dict[str, Any]) -> tuple[SourceEpisode, ...
         raise DatasetError(f"{root}/meta/episodes: episode_index should run 0..{len(rows) - 1}, found {indices[:10]}"
                            + (" ..." if len(indices) > 10 else ""))
     if len(rows) != info.get("total_episodes"):
-        raise DatasetError(f"{root}/meta/info.json: total_episodes is {info.get('total_episodes')} but "
+        raise DatasetError(f"{root / INFO_PATH}: total_episodes is {info.get('total_episodes')} but "
                            f"meta/episodes lists {len(rows)} episodes")
     return tuple(_episode(r, video_keys, stats_keys) for r in rows)
 

@@ -29,16 +29,11 @@ from flowpro_data.ingest.resample import (
     interpolate_joints,
     nearest_index,
 )
-from flowpro_data.ingest.segments import (
-    PHASE_AUTONOMOUS,
-    PHASE_CORRECTION,
-    PHASE_ROLLED_BACK,
-    SessionEpisode,
-    plan_episodes,
-)
+from flowpro_data.ingest.segments import SessionEpisode, plan_episodes
 from flowpro_data.ingest.source import LogSource
 from flowpro_data.ingest.streams import IMAGE_SCHEMAS, LogStreams, collect_streams, image_bytes
 from flowpro_data.ingest.video import CameraEncoder, CameraJob
+from flowpro_data.keys import PHASE_AUTONOMOUS, PHASE_CORRECTION, PHASE_ROLLED_BACK
 from flowpro_data.recipe import Recipe, VideoSettings
 
 PART_JSON = "part.json"

@@ -24,6 +24,7 @@ from flowpro_data.console import get_logger, progress
 from flowpro_data.errors import DatasetError, UsageError
 from flowpro_data.ingest.part import IngestOptions, build_part_safely, load_part
 from flowpro_data.ingest.source import LogSource, discover_logs
+from flowpro_data.keys import FLOWPRO_META_PATH, INFO_PATH
 from flowpro_data.recipe import H264_VIDEO, VIDEO_CODECS, Recipe, VideoSettings, inferred_recipe, load_recipe
 
 log = get_logger("ingest")
@@ -158,7 +159,7 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
     elif cfg.codec == "libsvtav1":
         video = replace(VideoSettings(), crf=video.crf if video.codec == "libsvtav1" else 30)
     if append:
-        info = json.loads((out / "meta" / "info.json").read_text()) if (out / "meta" / "info.json").exists() else {}
+        info = json.loads((out / INFO_PATH).read_text()) if (out / INFO_PATH).exists() else {}
         if info and int(info.get("fps", recipe.fps)) != recipe.fps:
             raise DatasetError(f"{out} has {info['fps']} fps but the recipe {recipe.name} resamples to "
                                f"{recipe.fps} fps; append with the recipe the dataset was built with")
@@ -174,7 +175,7 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
     reports: list[LogReport] = []
     known: set[str] = set()
     if append and not cfg.force:
-        meta_path = out / "meta" / "flowpro.json"
+        meta_path = out / FLOWPRO_META_PATH
         if meta_path.exists():
             known = {s["sha256"] for s in json.loads(meta_path.read_text())["sources"]}
     todo: list[tuple[int, LogSource, str, Path]] = []

@@ -14,10 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from flowpro_data.ingest.streams import RawEvent
-
-PHASE_AUTONOMOUS = 0
-PHASE_ROLLED_BACK = 1
-PHASE_CORRECTION = 2
+from flowpro_data.keys import PHASE_CORRECTION, PHASE_ROLLED_BACK
 
 
 @dataclass(frozen=True)

@@ -1,1 +1,1 @@
-"""Pair building: alignment of failed states to the correction, synthetic preferred chunks, batch mixing."""
+"""Pair building: alignment of failed states to the correction, synthetic preferred chunks, the pairs table."""

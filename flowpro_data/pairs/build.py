@@ -27,18 +27,14 @@ import pyarrow.parquet as pq
 
 from flowpro_data import __version__
 from flowpro_data.console import progress
+from flowpro_data.dataset import Frames, pairs_path, read_frames, read_interventions
 from flowpro_data.errors import DatasetError, UsageError
 from flowpro_data.pairs.align import nearest_on
 from flowpro_data.pairs.chunks import ChosenChunk, ChunkGates, RollbackStates, held_slice, synthetic_chunks
-from flowpro_data.pairs.dataset import Frames, read_frames, read_interventions
 from flowpro_data.pairs.interpolate import BridgeRule
 from flowpro_data.pairs.robot import RobotKinematics
 from flowpro_data.recipe import Recipe
 from flowpro_data.resources import load_schema
-
-
-def pairs_path(root: Path, round_k: int) -> Path:
-    return root / "pairs" / f"round-{round_k:03d}.parquet"
 
 
 def pairs_schema(horizon: int, action_dim: int) -> pa.Schema:
@@ -121,7 +117,7 @@ def build_pairs(cfg: BuildConfig) -> BuildSummary:
     if out.exists() and not cfg.overwrite:
         raise DatasetError(f"{out} exists; pass --overwrite to rebuild round {cfg.round}")
     frames = read_frames(cfg.dataset, require_interventions=True)
-    interventions = read_interventions(cfg.dataset).to_pylist()
+    interventions = read_interventions(cfg.dataset, frames).to_pylist()
     robot = RobotKinematics.from_recipe(cfg.recipe, frames.state_names, str(cfg.dataset))
     if frames.action_names != frames.state_names:
         raise DatasetError(f"{cfg.dataset}: action names {frames.action_names} differ from state names "

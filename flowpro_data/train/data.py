@@ -6,7 +6,7 @@ followed by ``observation.environment_state`` when the dataset has it (the simul
 key for object state). Rows with source "sft" point into the SFT dataset whose root the table's key-value
 metadata records.
 
-Buffers follow the batch-mix schedule (``pairs.mixing.BUFFERS``): ``current`` = this round's rollback and
+Buffers follow the batch-mix schedule (``train.mixing.BUFFERS``): ``current`` = this round's rollback and
 correction tuples, ``earlier`` = those of every earlier round, ``sft`` = the demonstrations.
 """
 
@@ -18,15 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 from torch import Tensor
 
+from flowpro_data.dataset import feature_names, pairs_path, read_frame_table, read_pairs
 from flowpro_data.errors import DatasetError
 from flowpro_data.keys import ACTION, OBS_ENV_STATE, OBS_STATE
-from flowpro_data.pairs.build import pairs_path
 from flowpro_data.pairs.chunks import held_slice
-from flowpro_data.pairs.dataset import column_matrix, read_info, sorted_frames
 from flowpro_data.train.trainer import TupleSet, concat_tuples
 from flowpro_data.train.vision import tuple_images
 
@@ -61,26 +59,14 @@ class PolicyFrames:
 
 def read_policy_frames(root: Path) -> PolicyFrames:
     """Load state (+ environment state) and action columns of a dataset (no video is read)."""
-    info = read_info(root)
-    feats = info["features"]
-    missing = [k for k in (OBS_STATE, ACTION) if k not in feats]
-    if missing:
-        raise DatasetError(f"{root} has no {', '.join(missing)} feature (it has {', '.join(sorted(feats))})")
-    keys = [OBS_STATE] + ([OBS_ENV_STATE] if OBS_ENV_STATE in feats else [])
-    files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
-    if not files:
-        raise DatasetError(f"{root} has no data/chunk-*/file-*.parquet files")
-    table, ep, starts, lengths = sorted_frames(files, ["episode_index", "frame_index", *keys, ACTION])
-
-    def mat(name: str) -> np.ndarray:
-        return column_matrix(table, name, np.float32)
-
-    names = tuple(n for k in keys for n in (feats[k].get("names") or [f"{k}.{i}" for i in range(feats[k]["shape"][0])]))
-    return PolicyFrames(root=root, fps=int(info["fps"]), state_names=names,
-                        action_names=tuple(feats[ACTION]["names"]),
-                        state=np.concatenate([mat(k) for k in keys], axis=1), action=mat(ACTION),
-                        episode_start={int(ep[s]): int(s) for s in starts},
-                        episode_length={int(ep[s]): int(n) for s, n in zip(starts, lengths, strict=True)})
+    ft = read_frame_table(root, [OBS_STATE, ACTION], [OBS_ENV_STATE])
+    keys = [k for k in (OBS_STATE, OBS_ENV_STATE) if k in ft.table.column_names]
+    return PolicyFrames(root=root, fps=int(ft.info["fps"]),
+                        state_names=tuple(n for k in keys for n in feature_names(ft.info, k)),
+                        action_names=tuple(feature_names(ft.info, ACTION)),
+                        state=np.concatenate([ft.matrix(k, np.float32) for k in keys], axis=1),
+                        action=ft.matrix(ACTION, np.float32),
+                        episode_start=ft.episode_start, episode_length=ft.episode_length)
 
 
 @dataclass(frozen=True)
@@ -140,16 +126,6 @@ def _filter(table: pa.Table, column: str, values: tuple[str, ...], keep: bool) -
     return table.filter(pa.array(mask if keep else ~mask))
 
 
-def read_pairs(dataset: Path, round_k: int) -> pa.Table:
-    path = pairs_path(dataset, round_k)
-    if not path.exists():
-        have = sorted(p.name for p in (dataset / "pairs").glob("round-*.parquet")) if (dataset / "pairs").is_dir() \
-            else []
-        raise DatasetError(f"{path} does not exist; {dataset} has pairs: {', '.join(have) or 'none'} "
-                           f"(build them with: flowpro-build-pairs {dataset} --round {round_k})")
-    return pq.read_table(path)
-
-
 def round_buffers(dataset: Path | None, round_k: int, *, earlier: Sequence[tuple[Path, int]] | None = None,
                   corrections_only: bool = False, sft_frames: PolicyFrames | None = None,
                   vision: CameraInput | None = None) -> dict[str, TupleSet]:
@@ -192,6 +168,12 @@ def round_buffers(dataset: Path | None, round_k: int, *, earlier: Sequence[tuple
         add("sft", Path(sft_root) if sft_root else sft_frames.root, sft_rows,  # type: ignore[union-attr]
             f"{pairs_path(dataset, round_k)} (sft rows)")
     out = {k: concat_tuples(v) for k, v in sets.items() if v}
+    if not out:
+        path = pairs_path(dataset, round_k)
+        raise DatasetError(f"{path} has no rows: round {round_k} built no tuples, so there is nothing to train on"
+                           if current.num_rows == 0 else
+                           f"none of the {current.num_rows} rows of {path} is an operator correction or an SFT "
+                           "tuple, the only tuples a corrections-only method trains on")
     widths = {k: v.state.shape[1] for k, v in out.items()}
     if len(set(widths.values())) > 1:
         raise DatasetError(f"the pairs of round {round_k} mix datasets with different policy inputs: {widths} "

@@ -32,6 +32,7 @@ from typing import Any, Literal
 
 import torch
 
+from flowpro_data.dataset import is_dataset, pairs_path
 from flowpro_data.errors import DatasetError, FlowproError, UsageError
 from flowpro_data.recipe import Recipe, load_recipe
 from flowpro_data.train.checkpoint import load_checkpoint, save_checkpoint
@@ -220,7 +221,7 @@ class SimLoop:
         if self.cfg.sft_dataset is not None:
             return self.cfg.sft_dataset
         d = round_dir(self.cfg.out, 0)
-        if not (d / "dataset" / "meta" / "info.json").exists():
+        if not is_dataset(d / "dataset"):
             if not (d / "logs").is_dir() or len(list((d / "logs").glob("*.mcap"))) * SESSION_EPISODES < \
                     self.cfg.expert_episodes:
                 self.echo(f"round 0: recording {self.cfg.expert_episodes} expert demonstrations")
@@ -257,7 +258,7 @@ class SimLoop:
         rec = RoundRecord(k, cfg.method)
         if not ckpt.exists():
             policy, _ = load_checkpoint(previous)
-            if not (d / "dataset" / "meta" / "info.json").exists():
+            if not is_dataset(d / "dataset"):
                 self.echo(f"round {k}: rolling out the round-{k - 1} policy for {cfg.rollout_episodes} episodes")
                 rec.rollout_successes, rec.interventions = record(
                     d / "logs", self.recipe, mode="rollout", episodes=cfg.rollout_episodes,
@@ -281,7 +282,7 @@ class SimLoop:
         return ckpt
 
     def buffers(self, k: int, dataset: Path) -> dict[str, TupleSet]:
-        from flowpro_data.pairs.build import BuildConfig, build_pairs, pairs_path
+        from flowpro_data.pairs.build import BuildConfig, build_pairs
 
         earlier = [(round_dir(self.cfg.out, j) / "dataset", j) for j in range(1, k)
                    if pairs_path(round_dir(self.cfg.out, j) / "dataset", j).exists()]

@@ -20,9 +20,9 @@ from torch import Tensor
 
 from flowpro_data.console import progress
 from flowpro_data.errors import FlowproError
-from flowpro_data.pairs.mixing import BUFFERS, BatchMixSampler, MixSchedule
 from flowpro_data.train.checkpoint import load_train_state, save_train_state
 from flowpro_data.train.distributed import Dist
+from flowpro_data.train.mixing import BUFFERS, BatchMixSampler, MixSchedule
 from flowpro_data.train.objective import (
     METHODS,
     PREFERENCE_METHODS,

@@ -19,13 +19,12 @@ import av
 import cv2
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 from torch import Tensor, nn
 
+from flowpro_data.dataset import episode_files, parquet_columns, read_info, read_parquet
 from flowpro_data.errors import DatasetError
 from flowpro_data.keys import camera_key
-from flowpro_data.pairs.dataset import read_info
 
 
 class ImageEncoder(nn.Module):
@@ -55,18 +54,15 @@ def resize_rgb(frame_rgb: np.ndarray, image_size: tuple[int, int]) -> np.ndarray
 
 
 def _episode_videos(root: Path, key: str) -> pa.Table:
-    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
     cols = ["episode_index", f"videos/{key}/chunk_index", f"videos/{key}/file_index", f"videos/{key}/from_timestamp"]
     tables = []
-    for f in files:
-        names = pq.read_schema(f).names
+    for f in episode_files(root):
+        names = parquet_columns(f)
         missing = [c for c in cols if c not in names]
         if missing:
             raise DatasetError(f"{root}: the episode metadata {f.name} has no {', '.join(missing)} "
                                f"(is {key} a camera of this dataset?)")
-        tables.append(pq.read_table(f, columns=cols))
-    if not tables:
-        raise DatasetError(f"{root} has no meta/episodes/chunk-*/file-*.parquet")
+        tables.append(read_parquet(f, cols))
     return pa.concat_tables(tables)
 
 

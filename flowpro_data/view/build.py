@@ -15,8 +15,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from flowpro_data.dataset import Frames, list_rounds, read_frames, read_info
 from flowpro_data.errors import UsageError
-from flowpro_data.pairs.dataset import Frames, read_frames, read_info
 from flowpro_data.pairs.robot import RobotKinematics
 from flowpro_data.recipe import DEFAULT_RECIPE, Recipe, load_recipe
 from flowpro_data.view import scene as sc
@@ -87,7 +87,7 @@ def build_view(cfg: ViewConfig) -> ViewResult:
 
     pair = None
     if cfg.pair is not None or cfg.round is not None or cfg.episode is None:
-        if cfg.pair is None and cfg.round is None and not source.list_rounds(root):
+        if cfg.pair is None and cfg.round is None and not list_rounds(root):
             summary.append(f"{root} has no pairs tables yet (build them with: flowpro-build-pairs {root} --round 1)")
         else:
             pair = source.load_pair(root, cfg.round, cfg.pair)

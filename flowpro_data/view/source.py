@@ -1,6 +1,6 @@
 """What flowpro-view reads from a dataset: the pairs tables (contract 3), one pair, one intervention, camera videos.
 
-Frames come from :func:`flowpro_data.pairs.dataset.read_frames` (no video decoding); this module adds the
+Files are read through :mod:`flowpro_data.dataset` (frames without video decoding); this module adds the
 look-ups the viewer needs and the user-facing errors for a selection that does not exist (which rounds,
 which pair indices, which episodes there are).
 """
@@ -8,32 +8,23 @@ which pair indices, which episodes there are).
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
+from flowpro_data.dataset import (
+    Frames,
+    episode_files,
+    existing_pairs_path,
+    parquet_columns,
+    read_info,
+    read_interventions,
+    read_parquet,
+)
 from flowpro_data.errors import DatasetError, UsageError
-from flowpro_data.keys import OBS_IMAGES_PREFIX
-from flowpro_data.pairs.build import pairs_path
-from flowpro_data.pairs.dataset import Frames, read_info, read_interventions
-
-_ROUND_FILE = re.compile(r"^round-(\d+)\.parquet$")
-
-
-def list_rounds(root: Path) -> list[int]:
-    """The rounds K that have a pairs/round-KKK.parquet under ``root``, ascending."""
-    folder = root / "pairs"
-    if not folder.is_dir():
-        return []
-    return sorted(int(m.group(1)) for p in folder.iterdir() if (m := _ROUND_FILE.match(p.name)))
-
-
-def _build_hint(root: Path) -> str:
-    return f"build them with: flowpro-build-pairs {root} --round 1"
+from flowpro_data.keys import INTERVENTIONS_PATH, OBS_IMAGES_PREFIX
 
 
 @dataclass(frozen=True)
@@ -71,15 +62,8 @@ def load_pair(root: Path, round_k: int | None, index: int | None) -> PairRow:
     Raises DatasetError when there is no pairs table (naming the rounds that exist and how to build one)
     and UsageError when ``index`` is out of range (naming the range).
     """
-    rounds = list_rounds(root)
-    if not rounds:
-        raise DatasetError(f"{root} has no pairs tables (pairs/round-KKK.parquet); {_build_hint(root)}")
-    k = rounds[-1] if round_k is None else round_k
-    if k not in rounds:
-        raise DatasetError(f"{root} has no pairs table for round {k} ({pairs_path(root, k)} is missing); "
-                           f"rounds that exist: {', '.join(map(str, rounds))}")
-    path = pairs_path(root, k)
-    table = pq.read_table(path)
+    k, path = existing_pairs_path(root, round_k)
+    table = read_parquet(path)
     n = table.num_rows
     if n == 0:
         raise DatasetError(f"{path} has no rows: round {k} built no tuples")
@@ -142,7 +126,7 @@ def load_intervention(root: Path, index: int) -> Intervention:
                 correction=Segment(int(r["correction_episode_index"]), int(r["correction_first_frame"]),
                                    int(r["correction_last_frame"])))
     known = ", ".join(str(r["intervention_index"]) for r in rows)
-    raise DatasetError(f"{root}: intervention {index} is not in meta/interventions.parquet (it has {known})")
+    raise DatasetError(f"{root}: intervention {index} is not in {INTERVENTIONS_PATH} (it has {known})")
 
 
 def check_episode(frames: Frames, episode: int) -> None:
@@ -193,12 +177,12 @@ def episode_videos(root: Path, episode: int) -> list[EpisodeVideo]:
     keys = [OBS_IMAGES_PREFIX + c for c in cams]
     wanted = ["episode_index"] + [f"videos/{k}/{f}" for k in keys for f in ("chunk_index", "file_index",
                                                                             "from_timestamp")]
-    for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
-        names = set(pq.read_schema(f).names)
+    for f in episode_files(root):
+        names = set(parquet_columns(f))
         missing = [w for w in wanted if w not in names]
         if missing:
             raise DatasetError(f"{f} lacks the video columns {', '.join(missing)}")
-        table = pq.read_table(f, columns=wanted)
+        table = read_parquet(f, wanted)
         hit = pc.index(table["episode_index"], episode).as_py()
         if hit < 0:
             continue

@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 import json
+import re
+import shutil
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from flowpro_data.dataset import pairs_path, read_frames
 from flowpro_data.errors import DatasetError
 from flowpro_data.ingest.run import IngestConfig, run_ingest
-from flowpro_data.pairs.build import BuildConfig, build_pairs, pairs_path, validate_rows
+from flowpro_data.keys import INTERVENTIONS_PATH
+from flowpro_data.pairs.build import BuildConfig, build_pairs, validate_rows
 from flowpro_data.pairs.cli import main as pairs_main
-from flowpro_data.pairs.dataset import read_frames
 from flowpro_data.pairs.robot import RobotKinematics
 from flowpro_data.recipe import load_recipe
 from flowpro_data.sim.session import SimConfig, record_session
@@ -155,3 +159,70 @@ def test_parallel_workers_write_the_same_table(datasets: tuple[Path, Path]) -> N
     a = pq.read_table(one.path)
     two = build_pairs(BuildConfig(dataset=rollout, round=7, recipe=RECIPE, stride=3, workers=2, overwrite=True))
     assert pq.read_table(two.path).equals(a) and two.tuples == one.tuples
+
+
+def _copy_with_interventions(rollout: Path, dest: Path, rows: list[dict]) -> Path:
+    """A copy of ``rollout`` whose meta/interventions.parquet holds ``rows`` (same schema)."""
+    shutil.copytree(rollout, dest, ignore=shutil.ignore_patterns("pairs"))
+    schema = pq.read_schema(rollout / INTERVENTIONS_PATH)
+    pq.write_table(pa.Table.from_pylist(rows, schema=schema), dest / INTERVENTIONS_PATH)
+    return dest
+
+
+def _first_intervention(rollout: Path) -> tuple[list[dict], dict, int]:
+    """The interventions' rows, the first one, and the length of its correction's episode."""
+    rows = pq.read_table(rollout / INTERVENTIONS_PATH).to_pylist()
+    frames = read_frames(rollout, require_interventions=True)
+    return rows, rows[0], frames.episode_length[rows[0]["correction_episode_index"]]
+
+
+@pytest.mark.parametrize("defect", ["negative frame -5", "past the episode's end", "duplicated row", "relabelled"])
+def test_each_bad_intervention_row_is_refused(datasets: tuple[Path, Path], tmp_path: Path, defect: str) -> None:
+    rows, r0, n = _first_intervention(datasets[0])
+    ivx, neg, cor = r0["intervention_index"], r0["negative_episode_index"], r0["correction_episode_index"]
+    table, expected = {
+        "negative frame -5": ([{**r0, "negative_first_frame": -5}, *rows[1:]],
+                              rf"row 0 \(intervention {ivx}\): negative segment episode {neg}, frames "
+                              rf"-5\.\.{r0['negative_last_frame']}: outside the episode's frames"),
+        "past the episode's end": ([{**r0, "correction_last_frame": n + 3}, *rows[1:]],
+                                   rf"row 0 \(intervention {ivx}\): correction segment episode {cor}, frames "
+                                   rf"{r0['correction_first_frame']}\.\.{n + 3}: outside the episode's frames "
+                                   rf"0\.\.{n - 1}"),
+        "duplicated row": ([*rows, r0], rf"row {len(rows)}: intervention_index {ivx} repeats row 0\n"
+                                        rf"  row {len(rows)}: the same segments as row 0"),
+        "relabelled": ([{**r0, "intervention_index": ivx + 1000}, *rows[1:]],
+                       rf"row 0 \(intervention {ivx + 1000}\): negative segment .*: its frames' intervention\.index "
+                       rf"should be {ivx + 1000} \(found {ivx} in "),
+    }[defect]
+    ds = _copy_with_interventions(datasets[0], tmp_path / "ds", table)
+    with pytest.raises(DatasetError, match=expected) as info:
+        build_pairs(BuildConfig(dataset=ds, round=1, recipe=RECIPE))
+    assert str(info.value).startswith(f"{ds / INTERVENTIONS_PATH} does not match the frames of {ds}")
+    assert not pairs_path(ds, 1).exists()
+
+
+def test_every_bad_intervention_row_is_listed_at_once(datasets: tuple[Path, Path], tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    rows, r0, n = _first_intervention(datasets[0])
+    bad = [{**r0, "negative_first_frame": -5}, {**r0, "correction_last_frame": n}, r0]
+    ds = _copy_with_interventions(datasets[0], tmp_path / "ds", [*rows, *bad])
+    assert pairs_main([str(ds), "--round", "1", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"flowpro-build-pairs: error: {ds / INTERVENTIONS_PATH} does not match the frames")
+    listed = {int(m) for m in re.findall(r"^  row (\d+)", err, flags=re.MULTILINE)}
+    assert listed == {len(rows), len(rows) + 1, len(rows) + 2}  # the three added rows, none of the good ones
+    assert "outside the episode's frames" in err and "repeats row 0" in err and "Traceback" not in err
+    assert not pairs_path(ds, 1).exists()
+
+
+@pytest.mark.parametrize("file", ["data/chunk-000/file-000.parquet", INTERVENTIONS_PATH])
+def test_a_corrupted_table_is_named(datasets: tuple[Path, Path], tmp_path: Path, file: str,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    ds = tmp_path / "ds"
+    shutil.copytree(datasets[0], ds, ignore=shutil.ignore_patterns("pairs"))
+    data = (ds / file).read_bytes()
+    (ds / file).write_bytes(data[: len(data) // 2])  # a copy cut short
+    assert pairs_main([str(ds), "--round", "1", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"flowpro-build-pairs: error: {ds / file} is not a readable parquet file (")
+    assert "Traceback" not in err

@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 import torch
 from train_fixtures import MiniPipeline
 
+from flowpro_data.dataset import pairs_path
 from flowpro_data.errors import DatasetError
-from flowpro_data.pairs.build import pairs_path
+from flowpro_data.train.cli import main as train_main
 from flowpro_data.train.data import read_policy_frames, round_buffers
 
 
@@ -49,5 +55,45 @@ def test_earlier_rounds_join_the_earlier_buffer(mini: MiniPipeline) -> None:
 
 
 def test_a_missing_round_names_the_rounds_that_exist(mini: MiniPipeline) -> None:
-    with pytest.raises(DatasetError, match=r"round-004.parquet does not exist; .* has pairs: round-001.parquet"):
+    with pytest.raises(DatasetError, match=r"has no pairs table for round 4 \(.*round-004.parquet does not exist\); "
+                                           r"rounds that exist: 1$"):
         round_buffers(mini.rollouts, 4)
+
+
+def _copy_with_pairs(mini: MiniPipeline, dest: Path, table: pa.Table | bytes) -> Path:
+    """A copy of the rollout dataset whose round-1 pairs table is ``table`` (or these bytes)."""
+    shutil.copytree(mini.rollouts, dest)
+    if isinstance(table, bytes):
+        pairs_path(dest, 1).write_bytes(table)
+    else:
+        pq.write_table(table, pairs_path(dest, 1))
+    return dest
+
+
+def test_a_round_without_tuples_says_so(mini: MiniPipeline, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    table = pq.read_table(pairs_path(mini.rollouts, 1))
+    ds = _copy_with_pairs(mini, tmp_path / "ds", table.slice(0, 0))
+    with pytest.raises(DatasetError, match=rf"^{pairs_path(ds, 1)} has no rows: round 1 built no tuples, so there "
+                                           "is nothing to train on$"):
+        round_buffers(ds, 1)
+    assert train_main(["--dataset", str(ds), "--init", str(mini.sft_ckpt), "--out", str(tmp_path / "run"),
+                       "--pairs-round", "1", "--steps", "2", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert f"{pairs_path(ds, 1)} has no rows" in err and "Traceback" not in err
+
+
+def test_dagger_on_a_round_without_corrections_says_so(mini: MiniPipeline, tmp_path: Path) -> None:
+    table = pq.read_table(pairs_path(mini.rollouts, 1))
+    rollback = table.filter(pc.equal(table["source"], "rollback"))
+    ds = _copy_with_pairs(mini, tmp_path / "ds", rollback)
+    assert len(round_buffers(ds, 1)["current"]) == rollback.num_rows
+    with pytest.raises(DatasetError, match=rf"none of the {rollback.num_rows} rows of .*round-001.parquet is an "
+                                           "operator correction or an SFT tuple"):
+        round_buffers(ds, 1, corrections_only=True)
+
+
+def test_a_corrupted_pairs_table_is_named(mini: MiniPipeline, tmp_path: Path) -> None:
+    data = pairs_path(mini.rollouts, 1).read_bytes()
+    ds = _copy_with_pairs(mini, tmp_path / "ds", data[: len(data) // 3])
+    with pytest.raises(DatasetError, match=rf"^{pairs_path(ds, 1)} is not a readable parquet file \("):
+        round_buffers(ds, 1)

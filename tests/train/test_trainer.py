@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from flowpro_data.errors import FlowproError
-from flowpro_data.pairs.mixing import MixSchedule
+from flowpro_data.train.mixing import MixSchedule
 from flowpro_data.train.objective import LossWeights
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 from flowpro_data.train.trainer import TrainConfig, TrainingDivergedError, TupleSet, lr_at, train_round

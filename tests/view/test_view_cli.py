@@ -21,9 +21,9 @@ import pyarrow.parquet as pq
 import pytest
 from rerun.experimental import RrdReader
 
+from flowpro_data.dataset import pairs_path, read_frames
 from flowpro_data.ingest.run import IngestConfig, run_ingest
-from flowpro_data.pairs.build import BuildConfig, build_pairs, pairs_path
-from flowpro_data.pairs.dataset import read_frames
+from flowpro_data.pairs.build import BuildConfig, build_pairs
 from flowpro_data.pairs.robot import RobotKinematics
 from flowpro_data.recipe import load_recipe
 from flowpro_data.sim.session import SimConfig, record_session
@@ -345,3 +345,16 @@ def test_bad_arguments(dataset: Path, argv: list[str], expected: str, capsys: py
 def test_not_a_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     msg = _error([str(tmp_path), "--save", str(tmp_path / "x.rrd")], capsys)
     assert msg == f"flowpro-view: error: {tmp_path} is not a LeRobot dataset: {tmp_path}/meta/info.json is missing"
+
+
+@pytest.mark.parametrize("file", ["meta/episodes/chunk-000/file-000.parquet", "pairs/round-001.parquet",
+                                  "data/chunk-000/file-000.parquet"])
+def test_a_corrupted_table_is_named(dataset: Path, tmp_path: Path, file: str,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    ds = tmp_path / "ds"
+    shutil.copytree(dataset, ds)
+    data = (ds / file).read_bytes()
+    (ds / file).write_bytes(data[: len(data) // 2])
+    msg = _error([str(ds), "--save", str(tmp_path / "x.rrd")], capsys)
+    assert msg.startswith(f"flowpro-view: error: {ds / file} is not a readable parquet file (")
+    assert not (tmp_path / "x.rrd").exists()

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch.utils.data import ConcatDataset, DataLoader, TensorDataset
 
-from flowpro_data.pairs.mixing import BUFFERS, BatchMixSampler, MixSchedule, batch_quotas
+from flowpro_data.train.mixing import BUFFERS, BatchMixSampler, MixSchedule, batch_quotas
 
 
 def composition(sampler: BatchMixSampler, batch: list[int]) -> dict[str, int]:
