@@ -4,6 +4,8 @@ For every intervention: states on tau_l (every ``stride`` frames) become prefere
 synthetic chunk to the correction, rejected = what the policy executed); states on tau_w become
 identical tuples; every ``stride``-th frame of the SFT dataset becomes an identical tuple. Chunks that
 fail a quality gate are not written, and each is counted under its reason; none is dropped silently.
+Every row carries the valid lengths of its two chunks (``chosen_valid``, ``rejected_valid``): the leading
+steps that are real; the rest pads past the end of tau_l, tau_w or an episode by holding the last command.
 """
 
 from __future__ import annotations
@@ -29,7 +31,17 @@ from flowpro_data import __version__
 from flowpro_data.console import progress
 from flowpro_data.errors import DatasetError, UsageError
 from flowpro_data.pairs.align import nearest_on
-from flowpro_data.pairs.chunks import ChosenChunk, ChunkGates, RollbackStates, held_slice, synthetic_chunks
+from flowpro_data.pairs.chunks import (
+    ChosenChunk,
+    ChunkGates,
+    RollbackStates,
+    command_lead_s,
+    command_trajectory,
+    held_slice,
+    held_valid,
+    state_velocity,
+    synthetic_chunks,
+)
 from flowpro_data.pairs.dataset import Frames, read_frames, read_interventions
 from flowpro_data.pairs.interpolate import BridgeRule
 from flowpro_data.pairs.robot import RobotKinematics
@@ -47,6 +59,7 @@ def pairs_schema(horizon: int, action_dim: int) -> pa.Schema:
         ("episode_index", pa.int64()), ("frame_index", pa.int64()), ("chosen", chunk), ("rejected", chunk),
         ("kind", pa.string()), ("source", pa.string()), ("round", pa.int64()), ("intervention_index", pa.int64()),
         ("align_distance", pa.float32()), ("transition_frame_index", pa.int64()),
+        ("chosen_valid", pa.int32()), ("rejected_valid", pa.int32()),
     ])
 
 
@@ -84,6 +97,8 @@ class BuildSummary:
     failures: Counter = field(default_factory=Counter)
     distances: list[float] = field(default_factory=list)
     seconds: float = 0.0
+    command_lead_s: float | None = None
+    """How far the dataset's commands lead its states (chunks.command_lead_s); chosen chunks start that far ahead."""
 
     def text(self) -> str:
         total = sum(self.tuples.values())
@@ -96,6 +111,9 @@ class BuildSummary:
                          + ", ".join(f"{r} {n}" for r, n in sorted(self.failures.items())))
         else:
             lines.append("  synthetic chunks rejected by quality gates: none")
+        if self.command_lead_s is not None:
+            lines.append(f"  commands lead the measured state by {1000 * self.command_lead_s:.0f} ms (median); "
+                         "chosen chunks start that far ahead of M")
         if self.distances:
             d = np.asarray(self.distances)
             lines.append(f"  align distance of rollback states: mean {d.mean():.3f}, median {np.median(d):.3f}, "
@@ -107,7 +125,8 @@ class _Rows:
     def __init__(self) -> None:
         self.cols: dict[str, list[Any]] = {k: [] for k in ("episode_index", "frame_index", "chosen", "rejected",
                                                            "kind", "source", "round", "intervention_index",
-                                                           "align_distance", "transition_frame_index")}
+                                                           "align_distance", "transition_frame_index",
+                                                           "chosen_valid", "rejected_valid")}
 
     def add(self, **values: Any) -> None:
         for k, v in values.items():
@@ -129,14 +148,16 @@ def build_pairs(cfg: BuildConfig) -> BuildSummary:
     H = cfg.horizon or cfg.recipe.chunk_horizon
     fps = frames.fps
     summary = BuildSummary(out)
+    summary.command_lead_s = lead_s = command_lead_s(robot, frames.state, frames.action,
+                                                     state_velocity(frames.state, frames.episode_index, fps))
     rows = _Rows()
     if cfg.workers > 1 and len(interventions) > 1:
         n = min(cfg.workers, len(interventions))
         parts = [interventions[i * len(interventions) // n:(i + 1) * len(interventions) // n] for i in range(n)]
         # this process builds the first share while n - 1 spawned ones (each ~1 s of imports first) build the rest
         with ProcessPoolExecutor(max_workers=n - 1, mp_context=get_context("spawn")) as pool:
-            others = [pool.submit(_build_some, cfg, frames, part, H) for part in parts[1:]]
-            shares = [_build_some(cfg, frames, parts[0], H), *(f.result() for f in others)]
+            others = [pool.submit(_build_some, cfg, frames, part, H, lead_s) for part in parts[1:]]
+            shares = [_build_some(cfg, frames, parts[0], H, lead_s), *(f.result() for f in others)]
             for cols, tuples, failures, distances in shares:
                 for k, v in cols.items():
                     rows.cols[k] += v
@@ -145,7 +166,7 @@ def build_pairs(cfg: BuildConfig) -> BuildSummary:
                 summary.distances += distances
     else:
         _interventions_tuples(progress(interventions, desc="interventions", unit="iv"), frames, robot, cfg, H, fps,
-                              rows, summary)
+                              lead_s, rows, summary)
     sft_root = None
     if cfg.sft is not None:
         sft = read_frames(cfg.sft, require_interventions=False)
@@ -157,16 +178,17 @@ def build_pairs(cfg: BuildConfig) -> BuildSummary:
             n = sft.episode_length[ep]
             for f in range(0, n, cfg.stride):
                 chunk = held_slice(sft.action, start + f, start + n - 1, H)
+                valid = held_valid(f, n - 1, H)
                 rows.add(episode_index=ep, frame_index=f, chosen=chunk, rejected=chunk, kind="identical",
                          source="sft", round=cfg.round, intervention_index=-1, align_distance=None,
-                         transition_frame_index=-1)
+                         transition_frame_index=-1, chosen_valid=valid, rejected_valid=valid)
                 summary.tuples[("identical", "sft")] += 1
-    _write(out, rows, H, len(frames.action_names), cfg, fps, sft_root, frames.action_names)
+    _write(out, rows, H, len(frames.action_names), cfg, fps, sft_root, frames.action_names, lead_s)
     summary.seconds = time.perf_counter() - t0
     return summary
 
 
-def _build_some(cfg: BuildConfig, frames: Frames, interventions: list[dict[str, Any]], H: int
+def _build_some(cfg: BuildConfig, frames: Frames, interventions: list[dict[str, Any]], H: int, lead_s: float
                 ) -> tuple[dict[str, list[Any]], Counter, Counter, list[float]]:
     """One share of the interventions, built here or in a spawned worker: their tuples (rows in order, counters).
 
@@ -174,7 +196,7 @@ def _build_some(cfg: BuildConfig, frames: Frames, interventions: list[dict[str, 
     """
     robot = RobotKinematics.from_recipe(cfg.recipe, frames.state_names, str(cfg.dataset))
     rows, summary = _Rows(), BuildSummary(pairs_path(cfg.dataset, cfg.round))
-    _interventions_tuples(interventions, frames, robot, cfg, H, frames.fps, rows, summary)
+    _interventions_tuples(interventions, frames, robot, cfg, H, frames.fps, lead_s, rows, summary)
     return rows.cols, summary.tuples, summary.failures, summary.distances
 
 
@@ -196,24 +218,30 @@ class _Rollback:
 
 
 def _interventions_tuples(interventions: Iterable[dict[str, Any]], frames: Frames, robot: RobotKinematics,
-                          cfg: BuildConfig, H: int, fps: int, rows: _Rows, summary: BuildSummary) -> None:
+                          cfg: BuildConfig, H: int, fps: int, lead_s: float, rows: _Rows, summary: BuildSummary
+                          ) -> None:
     """The tuples of interventions, in order; the chosen chunks of IV_BATCH interventions at a time are solved
-    as one batch."""
+    as one batch. Chosen chunks start on tau_l's command trajectory, ``lead_s`` ahead of its states."""
+    velocity = state_velocity(frames.state, frames.episode_index, fps)
     pending = iter(interventions)
-    while batch := [_rollback(iv, frames, robot, cfg) for iv in islice(pending, IV_BATCH)]:
+    while batch := [_rollback(iv, frames, robot, cfg, velocity, lead_s) for iv in islice(pending, IV_BATCH)]:
         chosen = synthetic_chunks(robot, [b.states for b in batch], H, fps, cfg.rule, cfg.gates)
         for b, c in zip(batch, chosen, strict=True):
             _intervention_tuples(b, c, frames, cfg, H, rows, summary)
 
 
-def _rollback(iv: dict[str, Any], frames: Frames, robot: RobotKinematics, cfg: BuildConfig) -> _Rollback:
+def _rollback(iv: dict[str, Any], frames: Frames, robot: RobotKinematics, cfg: BuildConfig, velocity: np.ndarray,
+              lead_s: float) -> _Rollback:
     neg = frames.rows(iv["negative_episode_index"], iv["negative_first_frame"], iv["negative_last_frame"])
     cor = frames.rows(iv["correction_episode_index"], iv["correction_first_frame"], iv["correction_last_frame"])
     q_l, q_w, a_w = frames.state[neg], frames.state[cor], frames.action[cor]
-    poses_l, poses_w, command_poses_w = robot.poses(q_l), robot.poses(q_w), robot.poses(a_w)
+    poses_l, poses_w = robot.poses(q_l), robot.poses(q_w)
     picks = np.arange(0, len(neg), cfg.stride)
     nearest, dist = nearest_on(poses_l.at(picks), poses_w, cfg.recipe.alignment)
-    return _Rollback(iv, neg, cor, dist, RollbackStates(q_l, poses_l, command_poses_w, a_w, picks, nearest))
+    c_l = command_trajectory(robot, q_l, velocity[neg], frames.action[neg], lead_s)
+    return _Rollback(iv, neg, cor, dist, RollbackStates(
+        q_state_l=q_l, poses_l=poses_l, command_poses_w=robot.poses(a_w), actions_w=a_w, m=picks, m_prime=nearest,
+        commands_l=c_l, command_poses_l=robot.poses(c_l), poses_w=poses_w))
 
 
 def _intervention_tuples(rb: _Rollback, chosen_chunks: list[ChosenChunk], frames: Frames, cfg: BuildConfig, H: int,
@@ -228,14 +256,17 @@ def _intervention_tuples(rb: _Rollback, chosen_chunks: list[ChosenChunk], frames
         rows.add(episode_index=iv["negative_episode_index"], frame_index=int(frames.frame_index[neg[m]]),
                  chosen=chosen.actions, rejected=held_slice(a_l, int(m), len(a_l) - 1, H), kind="preference",
                  source="rollback", round=cfg.round, intervention_index=ivx, align_distance=float(d),
-                 transition_frame_index=int(frames.frame_index[cor[chosen.transition_frame]]))
+                 transition_frame_index=int(frames.frame_index[cor[chosen.transition_frame]]),
+                 chosen_valid=chosen.valid, rejected_valid=held_valid(int(m), len(a_l) - 1, H))
         summary.tuples[("preference", "rollback")] += 1
         summary.distances.append(float(d))
     for m in range(0, len(cor), cfg.stride):
         chunk = held_slice(a_w, m, len(a_w) - 1, H)
+        valid = held_valid(m, len(a_w) - 1, H)
         rows.add(episode_index=iv["correction_episode_index"], frame_index=int(frames.frame_index[cor[m]]),
                  chosen=chunk, rejected=chunk, kind="identical", source="correction", round=cfg.round,
-                 intervention_index=ivx, align_distance=0.0, transition_frame_index=-1)
+                 intervention_index=ivx, align_distance=0.0, transition_frame_index=-1, chosen_valid=valid,
+                 rejected_valid=valid)
         summary.tuples[("identical", "correction")] += 1
 
 
@@ -245,7 +276,7 @@ def _chunk_array(chunks: list[np.ndarray], H: int, A: int) -> pa.Array:
 
 
 def _write(out: Path, rows: _Rows, H: int, A: int, cfg: BuildConfig, fps: int, sft_root: str | None,
-           action_names: list[str]) -> None:
+           action_names: list[str], lead_s: float) -> None:
     schema = pairs_schema(H, A)
     c = rows.cols
     arrays = [
@@ -255,11 +286,13 @@ def _write(out: Path, rows: _Rows, H: int, A: int, cfg: BuildConfig, fps: int, s
         pa.array(c["kind"], pa.string()), pa.array(c["source"], pa.string()), pa.array(c["round"], pa.int64()),
         pa.array(c["intervention_index"], pa.int64()), pa.array(c["align_distance"], pa.float32()),
         pa.array(c["transition_frame_index"], pa.int64()),
+        pa.array(c["chosen_valid"], pa.int32()), pa.array(c["rejected_valid"], pa.int32()),
     ]
     meta = {"flowpro.horizon": str(H), "flowpro.fps": str(fps), "flowpro.recipe": cfg.recipe.name,
             "flowpro.version": __version__, "flowpro.dataset_root": str(cfg.dataset.resolve()),
             "flowpro.sft_root": sft_root or "", "flowpro.round": str(cfg.round),
-            "flowpro.action_names": json.dumps(action_names), "flowpro.stride": str(cfg.stride)}
+            "flowpro.action_names": json.dumps(action_names), "flowpro.stride": str(cfg.stride),
+            "flowpro.command_lead_s": f"{lead_s:.6f}"}
     table = pa.Table.from_arrays(arrays, schema=schema.with_metadata(meta))
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")

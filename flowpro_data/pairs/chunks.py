@@ -6,13 +6,22 @@ Conventions (H = chunk horizon in frames):
   so past the end of tau_l the last command is held;
 - identical (tau_w states, SFT frames): the recorded actions from m on, held at the end of the
   correction (or of the SFT episode), so a correction chunk never includes the resumed policy;
-- chosen (synthetic, for tau_l states): the Cartesian bridge from M to J (interpolate.preferred_chunk)
-  solved to joints by IK seeded from M's joints, then the operator's recorded actions after J (exact, no
-  IK), held at the end of tau_w.
-The bridge starts at M's measured pose (where the robot is) and ends on the pose of the operator's
-*command* at J, with the command trajectory's velocity there, so it joins the recorded commands that
-follow without a seam. (Ending on the measured state at J instead leaves a jump of the actuator lag,
-50-80 ms of motion, which the joint-speed gate rejects.) M' and J are found on measured states.
+- chosen (synthetic, for tau_l states): the command in force at M (``command_trajectory``), then the
+  Cartesian bridge from it to the operator's command at J (interpolate.preferred_chunk_arrays) solved to
+  joints by IK seeded from that command, then the operator's recorded actions after J (exact, no IK),
+  held at the end of tau_w.
+Every recorded chunk is a command trajectory: a joint-position command leads the measured state by about
+one servo time constant (``command_lead_s`` measures it on the dataset; 64-69 ms in the simulator). So
+the bridge runs on the command trajectory too: it starts on the command in force at M, estimated as M's
+measured joints advanced by that lead along their velocity, leaves it with M's measured EE velocity,
+and ends on the pose of the operator's *command* at J with its velocity, so it joins the recorded
+commands at both ends without a seam.
+(Starting at M's measured pose instead under-commands the first ~0.15 s: its first step leads the state
+by half the lag of a recorded command.) M' and J are found on measured states.
+
+Past the end of tau_l, tau_w or an SFT episode a chunk holds the last command so that every chunk has H
+steps; its valid length (``ChosenChunk.valid``, ``held_valid``) counts the leading steps that are real,
+and the held rest carries no loss.
 
 Speed: the IK of the bridges is the cost. Chunks are built in batches (``synthetic_chunks``, many
 interventions at once) and every IK step runs over the whole batch (kinematics.solve_ik_batch); each
@@ -21,6 +30,7 @@ chunk comes out exactly as if it had been solved alone.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -28,10 +38,10 @@ import numpy as np
 
 from flowpro_data.kinematics import ArmModel, IkParams, solve_ik_batch
 from flowpro_data.pairs.align import ArmPoses
-from flowpro_data.pairs.interpolate import BridgeRule, pchip_interpolate, preferred_chunk_arrays
+from flowpro_data.pairs.interpolate import BridgeRule, pchip_interpolate, preferred_chunk_arrays, valid_steps
 from flowpro_data.pairs.robot import RobotKinematics
 
-GATE_REASONS = ("ik_residual", "joint_limit", "joint_speed")
+GATE_REASONS = ("ik_residual", "joint_limit", "joint_speed", "closed_on_air")
 
 
 @dataclass(frozen=True)
@@ -40,6 +50,9 @@ class ChunkGates:
 
     max_ik_error_m: float = 0.005
     max_joint_speed_rad_s: float = 4.0
+    grip_blocked_width: float = 0.05
+    """Normalised gripper width by which an object in the jaws keeps them open past their command
+    (the closed_on_air gate's margin; the SO-101's jaws stop ~0.22 short of closed on the sim's cube)."""
     ik_mode: str = "position"
     """``position`` for 5-DOF arms like the SO-101 (orientation via the null space); ``pose`` for 6+ DOF."""
 
@@ -51,14 +64,18 @@ class ChosenChunk:
     bridge_frames: int
     max_ik_error_m: float
     reason: str | None  # None when every gate passed
+    valid: int = 0
+    """Leading steps that are real (the rest holds tau_w's last command past its end)."""
 
 
 @dataclass(frozen=True)
 class RollbackStates:
     """States m of one intervention's tau_l whose chosen chunks are wanted, aligned to m_prime on tau_w.
 
-    ``q_state_l`` (T_l, D) are tau_l's measured joint vectors and ``poses_l`` their EE poses;
-    ``command_poses_w`` are the EE poses of tau_w's recorded actions ``actions_w`` (T_w, D);
+    ``q_state_l`` (T_l, D) are tau_l's measured joint vectors and ``poses_l`` their EE poses; ``commands_l``
+    (T_l, D) the command trajectory in force at each of its states (:func:`command_trajectory`) and
+    ``command_poses_l`` their poses; ``command_poses_w`` are the EE
+    poses of tau_w's recorded actions ``actions_w`` (T_w, D), ``poses_w`` those of its measured states;
     ``m`` and ``m_prime`` (K,) int are frame offsets within tau_l and tau_w.
     """
 
@@ -68,6 +85,57 @@ class RollbackStates:
     actions_w: np.ndarray
     m: np.ndarray
     m_prime: np.ndarray
+    commands_l: np.ndarray
+    command_poses_l: ArmPoses
+    poses_w: ArmPoses
+
+
+def state_velocity(state: np.ndarray, episode_index: np.ndarray, fps: int) -> np.ndarray:
+    """Joint velocities (N, D) in units/s of frames sorted by (episode, frame): central differences within
+    each episode, one-sided at its first and last frame (zero for a one-frame episode)."""
+    n = len(state)
+    i = np.arange(n)
+    lo = np.where((i > 0) & (episode_index[np.maximum(i - 1, 0)] == episode_index), i - 1, i)
+    hi = np.where((i < n - 1) & (episode_index[np.minimum(i + 1, n - 1)] == episode_index), i + 1, i)
+    span = np.maximum(hi - lo, 1)[:, None]
+    return (state[hi] - state[lo]) * fps / span
+
+
+MIN_LEAD_SPEED_RAD_S = 0.3
+"""Frames whose arm joints move slower than this (norm, rad/s) do not enter the lead estimate."""
+
+
+def command_lead_s(robot: RobotKinematics, state: np.ndarray, action: np.ndarray, velocity: np.ndarray) -> float:
+    """How far the recorded commands lead the measured states (s): the median over moving frames of the time
+    shift tau that best aligns each state to its command to first order, tau = <a - q, qdot> / |qdot|^2 (the
+    least-squares solution of q + tau qdot = a over the arm joints). A first-order servo qdot = (a - q) / T_c
+    gives T_c (the simulator's 65 ms; a real arm's servo lag). 0 when no frame moves."""
+    cols = np.concatenate(robot.joint_cols)
+    qd = velocity[:, cols]
+    speed2 = (qd * qd).sum(axis=1)
+    moving = speed2 >= MIN_LEAD_SPEED_RAD_S**2
+    if not moving.any():
+        return 0.0
+    tau = ((action[moving][:, cols] - state[moving][:, cols]) * qd[moving]).sum(axis=1) / speed2[moving]
+    return float(np.median(tau))
+
+
+def command_trajectory(robot: RobotKinematics, q_state: np.ndarray, velocity: np.ndarray, commands: np.ndarray,
+                       lead_s: float) -> np.ndarray:
+    """The command in force at each state (T, D), as a smooth trajectory: the arm joints' measured position
+    advanced by the command lead, q + lead_s * qdot, within the joint limits; each gripper's recorded
+    command (a gripper's position stops at an object its command does not, so the lag model holds only for
+    the arm). The recorded arm commands themselves are not used: a learned chunk policy's commands jump at
+    every re-plan and may lie outside the limits (the servos clip them), and a chosen chunk must start on
+    the command a good controller would have in force at M, not on the policy's jumps."""
+    out = np.asarray(q_state, dtype=np.float64) + lead_s * velocity
+    for a, arm in enumerate(robot.arms):
+        cols = robot.joint_cols[a]
+        out[:, cols] = np.clip(out[:, cols], arm.lower_rad, arm.upper_rad)
+        gcol = robot.gripper_cols[a]
+        if gcol is not None:
+            out[:, gcol] = np.clip(commands[:, gcol], *arm.gripper_limits_rad)
+    return out
 
 
 def held_slice(actions: np.ndarray, start: int, stop: int, horizon: int) -> np.ndarray:
@@ -76,39 +144,47 @@ def held_slice(actions: np.ndarray, start: int, stop: int, horizon: int) -> np.n
     return actions[idx]
 
 
-def synthetic_chunk(robot: RobotKinematics, q_state_l: np.ndarray, poses_l: ArmPoses, m: int,
-                    command_poses_w: ArmPoses, actions_w: np.ndarray, m_prime: int, horizon: int, fps: int,
-                    rule: BridgeRule, gates: ChunkGates) -> ChosenChunk:
-    """The chosen chunk for state m of tau_l aligned to m_prime of tau_w (see module docstring).
+def held_valid(start: int, stop: int, horizon: int) -> int:
+    """The real (not held) leading steps of ``held_slice(actions, start, stop, horizon)``."""
+    return int(min(horizon, stop - start + 1))
 
-    ``command_poses_w`` are the EE poses of tau_w's recorded actions (FK of ``actions_w``). One state
-    of :func:`synthetic_chunks`, which costs far less per chunk for many chunks.
+
+def synthetic_chunk(robot: RobotKinematics, states: RollbackStates, k: int, horizon: int, fps: int,
+                    rule: BridgeRule, gates: ChunkGates) -> ChosenChunk:
+    """The chosen chunk for state ``states.m[k]`` of tau_l (see module docstring).
+
+    One state of :func:`synthetic_chunks`, which costs far less per chunk for many chunks.
     """
-    states = RollbackStates(q_state_l, poses_l, command_poses_w, actions_w, np.array([m]), np.array([m_prime]))
-    return synthetic_chunks(robot, [states], horizon, fps, rule, gates)[0][0]
+    one = dataclasses.replace(states, m=np.asarray(states.m)[k:k + 1], m_prime=np.asarray(states.m_prime)[k:k + 1])
+    return synthetic_chunks(robot, [one], horizon, fps, rule, gates)[0][0]
 
 
 def synthetic_chunks(robot: RobotKinematics, interventions: Sequence[RollbackStates], horizon: int, fps: int,
                      rule: BridgeRule, gates: ChunkGates) -> list[list[ChosenChunk]]:
     """The chosen chunks of the given states of many interventions: one list per intervention, in order.
 
-    Each chunk is what :func:`synthetic_chunk` defines. The Cartesian bridges of an intervention are
-    built together (:func:`preferred_chunk_arrays`), and the IK of all bridges of all interventions
-    runs as one batch per arm (:func:`bridge_joints_padded`), which is where the time goes. All B
-    chunks are held as arrays (B, H, ...) padded past each bridge.
+    Each chunk is what the module docstring defines: step 0 is the command in force at M, steps 1 .. n_b
+    the bridge to the operator's command at J (IK), then tau_w's commands after J. The Cartesian bridges
+    of an intervention are built together (:func:`preferred_chunk_arrays`, on command poses), and the IK
+    of all bridges of all interventions runs as one batch per arm (:func:`bridge_joints_padded`), which
+    is where the time goes. All B chunks are held as arrays (B, H, ...) padded past each bridge.
     """
     step = np.arange(horizon)
-    carts, follows, starts = [], [], []
+    carts, follows, starts, valids, on_air = [], [], [], [], []
     for iv in interventions:
-        pl, pw = iv.poses_l, iv.command_poses_w
-        c = preferred_chunk_arrays(pl.p_world_ee, pl.R_world_ee, pl.g, iv.m, pw.p_world_ee, pw.R_world_ee, pw.g,
-                                   iv.m_prime, horizon, fps, rule)
-        n_bridge = np.minimum(c.bridge_frames, horizon)
-        # after the bridge: the operator's commands from J + 1 on, the last one held (held_slice)
-        follow = np.clip(c.transition_index[:, None] + 1 + step[None] - n_bridge[:, None], 0, len(iv.actions_w) - 1)
+        pl, pw = iv.command_poses_l, iv.command_poses_w
+        m = np.asarray(iv.m, dtype=np.int64)
+        c = preferred_chunk_arrays(pl.p_world_ee, pl.R_world_ee, pl.g, m, pw.p_world_ee, pw.R_world_ee, pw.g,
+                                   iv.m_prime, horizon, fps, rule, p_l_velocity=iv.poses_l.p_world_ee)
+        # after the bridge (step n_b is J): the operator's commands from J + 1 on, the last one held
+        follow = np.clip(c.transition_index[:, None] + step[None] - c.bridge_frames[:, None], 0,
+                         len(iv.actions_w) - 1)
         carts.append(c)
         follows.append(iv.actions_w[follow])
-        starts.append(iv.q_state_l[np.asarray(iv.m, dtype=np.int64)])
+        starts.append(iv.commands_l[m])
+        valids.append(valid_steps(c.bridge_frames, c.transition_index, len(iv.actions_w), horizon))
+        on_air.append(closed_on_air(iv.poses_l.g[m], iv.poses_w.g[c.transition_index],
+                                    iv.command_poses_w.g[c.transition_index], c.g, gates))
     if not carts:
         return []
     p = np.concatenate([c.p_world_ee for c in carts])
@@ -116,27 +192,48 @@ def synthetic_chunks(robot: RobotKinematics, interventions: Sequence[RollbackSta
     g = np.concatenate([c.g for c in carts])
     transition = np.concatenate([c.transition_index for c in carts])
     bridge_frames = np.concatenate([c.bridge_frames for c in carts])
-    n_bridge = np.minimum(bridge_frames, horizon)
+    n_ik = np.minimum(bridge_frames, horizon - 1)  # IK'd steps 1 .. n_b (J's pose at n_b) within the chunk
     out = np.concatenate(follows)  # (B, H, D)
-    q_start = np.concatenate(starts)  # (B, D)
-    in_bridge = step[None] < n_bridge[:, None]  # (B, H)
+    q_cmd = np.concatenate(starts)  # (B, D): the command in force at M, step 0
+    out[:, 0] = q_cmd
+    in_bridge = (step[None] >= 1) & (step[None] <= n_ik[:, None])  # (B, H)
     max_err = np.zeros(len(out))
     for a, arm in enumerate(robot.arms):
         cols = robot.joint_cols[a]
-        q_bridge, err = bridge_joints_padded(arm, p[:, :, a], R[:, :, a], n_bridge, q_start[:, cols], gates)
-        out[:, :, cols] = np.where(in_bridge[:, :, None], q_bridge, out[:, :, cols])
-        max_err = np.maximum(max_err, np.where(in_bridge, err, 0.0).max(axis=1, initial=0.0))
+        q_bridge, err = bridge_joints_padded(arm, p[:, 1:, a], R[:, 1:, a], n_ik, q_cmd[:, cols], gates)
+        out[:, 1:, cols] = np.where(in_bridge[:, 1:, None], q_bridge, out[:, 1:, cols])
+        max_err = np.maximum(max_err, np.where(in_bridge[:, 1:], err, 0.0).max(axis=1, initial=0.0))
         gcol = robot.gripper_cols[a]
         if gcol is not None:
             out[:, :, gcol] = np.where(in_bridge, robot.gripper_joint_values(a, g[:, :, a]), out[:, :, gcol])
-    reasons = gate_reasons(robot, q_start, out, max_err, fps, gates)
+    valid = np.concatenate(valids)
+    reasons = gate_reasons(robot, q_cmd, out, max_err, fps, gates, np.concatenate(on_air))
     chosen: list[list[ChosenChunk]] = []
     b = 0
     for iv in interventions:
-        chosen.append([ChosenChunk(out[i], int(transition[i]), int(bridge_frames[i]), float(max_err[i]), reasons[i])
-                       for i in range(b, b + len(iv.m))])
+        chosen.append([ChosenChunk(out[i], int(transition[i]), int(bridge_frames[i]), float(max_err[i]), reasons[i],
+                                   int(valid[i])) for i in range(b, b + len(iv.m))])
         b += len(iv.m)
     return chosen
+
+
+def closed_on_air(g_state_m: np.ndarray, g_state_j: np.ndarray, g_command_j: np.ndarray, g_chunk: np.ndarray,
+                  gates: ChunkGates) -> np.ndarray:
+    """Chunks (K,) that keep a gripper closed on nothing: at J the operator holds an object, at M the policy
+    had closed on air, and the chunk never opens the jaws wide enough to take the object.
+
+    Normalised widths per arm: ``g_state_m`` (K, arms) measured at M, ``g_state_j`` / ``g_command_j``
+    (K, arms) measured and commanded at J, ``g_chunk`` (K, H, arms) the chunk's commands. "Holds" is a
+    position-controlled gripper's signature of an object in its jaws: the measured opening stays more than
+    ``grip_blocked_width`` above the command; "closed on air" is a measured opening more than that below
+    the operator's at J. Following the operator's lift from such a state lifts nothing, which is why the
+    alignment (on poses, the gripper weighing little) can pick it.
+    """
+    margin = gates.grip_blocked_width
+    holds_at_j = g_state_j - g_command_j > margin
+    empty_at_m = g_state_m < g_state_j - margin
+    never_opens = g_chunk.max(axis=1) < g_state_j
+    return np.any(holds_at_j & empty_at_m & never_opens, axis=-1)
 
 
 KNOT_EVERY = 4
@@ -222,19 +319,22 @@ def bridge_joints_padded(arm: ArmModel, p_target: np.ndarray, R_target: np.ndarr
 
 
 def gate_reason(robot: RobotKinematics, q_start: np.ndarray, chunk: np.ndarray, ik_error_m: float, fps: int,
-                gates: ChunkGates) -> str | None:
+                gates: ChunkGates, on_air: bool = False) -> str | None:
     """The first gate a chunk fails, or None."""
     return gate_reasons(robot, np.asarray(q_start)[None], np.asarray(chunk)[None], np.array([ik_error_m]), fps,
-                        gates)[0]
+                        gates, np.array([on_air]))[0]
 
 
 def gate_reasons(robot: RobotKinematics, q_start: np.ndarray, chunks: np.ndarray, ik_error_m: np.ndarray, fps: int,
-                 gates: ChunkGates) -> list[str | None]:
-    """The first gate each chunk fails (GATE_REASONS order), or None: chunks (B, H, D) from states q_start (B, D).
+                 gates: ChunkGates, on_air: np.ndarray | None = None) -> list[str | None]:
+    """The first gate each chunk fails (GATE_REASONS order), or None: chunks (B, H, D) after the commands
+    q_start (B, D) (for a chosen chunk: the command in force at M, its own step 0).
 
     ik_residual: the bridge's worst IK position error (m) is over the gate; joint_limit: a joint is out of
-    its URDF limits (1e-6 rad slack); joint_speed: a step, the first one from the state included, moves a
-    joint faster than the gate (rad/s).
+    its URDF limits (1e-6 rad slack); joint_speed: a step, the first one from q_start included, moves a
+    joint faster than the gate (rad/s); closed_on_air: ``on_air`` (B,) bool, from :func:`closed_on_air`.
+    The speed is measured between commands, not from the measured state, which a command leads by the
+    servo's lag.
     """
     ik = np.asarray(ik_error_m) > gates.max_ik_error_m
     limit = np.zeros(len(chunks), dtype=bool)
@@ -244,5 +344,6 @@ def gate_reasons(robot: RobotKinematics, q_start: np.ndarray, chunks: np.ndarray
     arm_cols = np.concatenate(robot.joint_cols)
     path = np.concatenate([q_start[:, None, arm_cols], chunks[:, :, arm_cols]], axis=1)
     speed = np.abs(np.diff(path, axis=1)).max(axis=(1, 2)) * fps > gates.max_joint_speed_rad_s
-    return [GATE_REASONS[0] if i else GATE_REASONS[1] if lim else GATE_REASONS[2] if s else None
-            for i, lim, s in zip(ik.tolist(), limit.tolist(), speed.tolist(), strict=True)]
+    air = np.zeros(len(chunks), dtype=bool) if on_air is None else np.asarray(on_air, dtype=bool)
+    failed = np.stack([ik, limit, speed, air], axis=1)
+    return [GATE_REASONS[int(np.argmax(f))] if f.any() else None for f in failed]

@@ -5,7 +5,8 @@ the gripper, then tau_w onward) but not the transition point J nor the control p
 
 - Control points from the local velocities, so the path is C1 at both ends:
   P0 = p_M, P3 = p_J, P1 = P0 + v_M * T / 3, P2 = P3 - v_J * T / 3, where T is the bridge duration in s
-  and v the end-effector velocities (m/s) of tau_l at M and of tau_w at J. B'(0) / T = v_M and B'(1) / T = v_J.
+  and v the end-effector velocities (m/s) of tau_l at M (measured) and of tau_w's commands at J.
+  B'(0) / T = v_M and B'(1) / T = v_J.
 - J is a look-ahead from M' (M's nearest state on tau_w) bounded by the correction's own speed: the
   bridge must cover ||p_M - p_M'|| at no more than the operator's speed near M', so it lasts
   n_b = clip(ceil(fps * gap_m / max(v_corr, v_floor)), min_bridge, max_bridge) frames and J = M' + n_b
@@ -14,8 +15,12 @@ the gripper, then tau_w onward) but not the transition point J nor the control p
   behind the correction. Since J moves ahead as the bridge lengthens, n_b is increased until it also
   covers ||p_M - p_J|| at that speed (a few fixed-point steps, capped at max_bridge). ``BridgeRule`` holds
   the knobs.
+- The bridge lives on the *command* trajectory, as every recorded chunk does: a joint-position command
+  leads the measured state by about one servo time constant, so the chunk for state M starts with the
+  command in force at M (step 0, s = 0) and reaches the operator's command at J at step n_b (s = 1).
+  The poses passed in for tau_l are those of its recorded commands (FK of the actions), and so are tau_w's.
 - After J the chunk follows tau_w; when tau_w runs out it holds tau_w's last pose (the operator's final
-  state), so every chunk has exactly H steps.
+  state), so every chunk has exactly H steps; ``valid_steps`` says how many of them are real.
 """
 
 from __future__ import annotations
@@ -121,9 +126,9 @@ def preferred_chunk(p_l: np.ndarray, R_l: np.ndarray, g_l: np.ndarray, m: int, p
                     g_w: np.ndarray, m_prime: int, horizon: int, fps: int, rule: BridgeRule) -> CartesianChunk:
     """The synthetic preferred chunk for state m of tau_l, aligned to m_prime on tau_w.
 
-    Arrays are (T, arms, ...) as in ``ArmPoses``. Step k of the chunk is the target for the frame after
-    M (k = 1 .. H); the bridge reaches J at step n_b and then follows tau_w[J + 1 ...]. One state of
-    :func:`preferred_chunks`.
+    Arrays are (T, arms, ...) as in ``ArmPoses`` (command poses, see the module docstring). Step k of the
+    chunk is the target in force at frame M + k (k = 0 .. H - 1): step 0 is tau_l's pose at M, the bridge
+    reaches J at step n_b and then follows tau_w[J + 1 ...]. One state of :func:`preferred_chunks`.
     """
     return preferred_chunks(p_l, R_l, g_l, np.array([m]), p_w, R_w, g_w, np.array([m_prime]), horizon, fps,
                             rule)[0]
@@ -170,9 +175,10 @@ def _central_velocity(p: np.ndarray, i: np.ndarray, fps: int) -> np.ndarray:
 
 def preferred_chunks(p_l: np.ndarray, R_l: np.ndarray, g_l: np.ndarray, m: np.ndarray, p_w: np.ndarray,
                      R_w: np.ndarray, g_w: np.ndarray, m_prime: np.ndarray, horizon: int, fps: int,
-                     rule: BridgeRule) -> list[CartesianChunk]:
-    """:func:`preferred_chunk` for the states m (K,) of one tau_l, aligned to m_prime (K,), computed together."""
-    c = preferred_chunk_arrays(p_l, R_l, g_l, m, p_w, R_w, g_w, m_prime, horizon, fps, rule)
+                     rule: BridgeRule, p_l_velocity: np.ndarray | None = None) -> list[CartesianChunk]:
+    """:func:`preferred_chunk` for the states m (K,) of one tau_l, aligned to m_prime (K,), computed together
+    (``p_l_velocity`` as in :func:`preferred_chunk_arrays`)."""
+    c = preferred_chunk_arrays(p_l, R_l, g_l, m, p_w, R_w, g_w, m_prime, horizon, fps, rule, p_l_velocity)
     return [CartesianChunk(c.p_world_ee[k], c.R_world_ee[k], c.g[k], int(c.transition_index[k]),
                            int(c.bridge_frames[k])) for k in range(len(c.bridge_frames))]
 
@@ -190,8 +196,11 @@ class CartesianChunks:
 
 def preferred_chunk_arrays(p_l: np.ndarray, R_l: np.ndarray, g_l: np.ndarray, m: np.ndarray, p_w: np.ndarray,
                            R_w: np.ndarray, g_w: np.ndarray, m_prime: np.ndarray, horizon: int, fps: int,
-                           rule: BridgeRule) -> CartesianChunks:
-    """The chunks of :func:`preferred_chunks` as arrays (K, H, arms, ...).
+                           rule: BridgeRule, p_l_velocity: np.ndarray | None = None) -> CartesianChunks:
+    """The chunks of :func:`preferred_chunks` as arrays (K, H, arms, ...); J and n_b (K,).
+
+    The start tangent is the velocity of ``p_l_velocity`` at m (default ``p_l``): pass the measured poses
+    when p_l is an estimated command trajectory, whose own differences amplify the policy's jerk.
 
     The Bezier bridges, Slerps and gripper ramps of all K chunks and all arms are evaluated at once;
     steps past a bridge take tau_w's poses after J, holding its last one.
@@ -200,11 +209,11 @@ def preferred_chunk_arrays(p_l: np.ndarray, R_l: np.ndarray, g_l: np.ndarray, m:
     m_prime = np.asarray(m_prime, dtype=np.int64)
     n_b, j = bridge_plan(p_l, m, p_w, m_prime, fps, rule)
     step = np.arange(horizon)
-    in_bridge = step[None] < np.minimum(n_b, horizon)[:, None]  # (K, H)
-    s = (step[None] + 1) / n_b[:, None]  # (K, H): bridge parameter of step k (> 1 past the bridge)
+    in_bridge = step[None] <= n_b[:, None]  # (K, H): steps 0 .. n_b, the start and J included
+    s = step[None] / n_b[:, None]  # (K, H): bridge parameter of step k (> 1 past the bridge)
     T = (n_b / fps)[:, None, None]
     P0, P3 = p_l[m], p_w[j]  # (K, arms, 3)
-    P1 = P0 + _central_velocity(p_l, m, fps) * T / 3.0
+    P1 = P0 + _central_velocity(p_l if p_l_velocity is None else p_l_velocity, m, fps) * T / 3.0
     P2 = P3 - _central_velocity(p_w, j, fps) * T / 3.0
     s4 = s[:, :, None, None]
     bezier = (((1 - s4) ** 3) * P0[:, None] + 3 * ((1 - s4) ** 2) * s4 * P1[:, None]
@@ -218,11 +227,17 @@ def preferred_chunk_arrays(p_l: np.ndarray, R_l: np.ndarray, g_l: np.ndarray, m:
     c2 = np.where(tiny[:, None], 0.0, 1 - np.cos(th))[..., None, None]
     R_bridge = R_l[m][:, None] @ (np.eye(3) + c1 * K + c2 * (K @ K))
     g_bridge = (1 - s[:, :, None]) * g_l[m][:, None] + s[:, :, None] * g_w[j][:, None]
-    follow = np.clip(j[:, None] + 1 + step[None] - np.minimum(n_b, horizon)[:, None], 0, len(p_w) - 1)  # (K, H)
+    follow = np.clip(j[:, None] + step[None] - n_b[:, None], 0, len(p_w) - 1)  # (K, H): J + 1 ... after step n_b
     p = np.where(in_bridge[:, :, None, None], bezier, p_w[follow])
     R = np.where(in_bridge[:, :, None, None, None], R_bridge, R_w[follow])
     g = np.where(in_bridge[:, :, None], g_bridge, g_w[follow])
     return CartesianChunks(p, R, g, j, n_b)
+
+
+def valid_steps(bridge_frames: np.ndarray, transition_index: np.ndarray, n_w: int, horizon: int) -> np.ndarray:
+    """How many leading steps of each chunk are real (K,) int: the bridge's n_b steps before J, then tau_w from J
+    to its last state (n_w states); the rest of the H steps holds tau_w's last pose and carries no loss."""
+    return np.minimum(np.asarray(bridge_frames) + n_w - np.asarray(transition_index), horizon).astype(np.int32)
 
 
 def pchip_interpolate(x: np.ndarray, y: np.ndarray, x_new: np.ndarray) -> np.ndarray:

@@ -110,10 +110,12 @@ def test_bridge_is_continuous_with_tau_w_at_J(m: int, m_prime: int, H: int) -> N
     assert chunk.p_world_ee.shape == (H, 1, 3) and chunk.R_world_ee.shape == (H, 1, 3, 3)
     j, n_b = chunk.transition_index, chunk.bridge_frames
     assert j == min(m_prime + n_b, 39) and rule.min_bridge <= n_b <= rule.max_bridge
-    if n_b <= H:
-        np.testing.assert_allclose(chunk.p_world_ee[n_b - 1], p_w[j], atol=1e-12)  # reaches J exactly
-        np.testing.assert_allclose(chunk.g[n_b - 1], g_w[j], atol=1e-12)
-        after = chunk.p_world_ee[n_b:]
+    np.testing.assert_allclose(chunk.p_world_ee[0], p_l[m], atol=1e-12)  # starts on tau_l's pose at M
+    np.testing.assert_allclose(chunk.g[0], g_l[m], atol=1e-12)
+    if n_b < H:
+        np.testing.assert_allclose(chunk.p_world_ee[n_b], p_w[j], atol=1e-12)  # reaches J exactly at step n_b
+        np.testing.assert_allclose(chunk.g[n_b], g_w[j], atol=1e-12)
+        after = chunk.p_world_ee[n_b + 1:]
         expected = p_w[np.minimum(np.arange(j + 1, j + 1 + len(after)), 39)]
         np.testing.assert_allclose(after, expected, atol=1e-12)  # then follows tau_w, holding its end
     steps = np.linalg.norm(np.diff(chunk.p_world_ee[:, 0], axis=0), axis=-1)

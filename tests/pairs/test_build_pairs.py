@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -14,6 +15,7 @@ from flowpro_data.ingest.run import IngestConfig, run_ingest
 from flowpro_data.pairs.build import BuildConfig, build_pairs, pairs_path, validate_rows
 from flowpro_data.pairs.cli import main as pairs_main
 from flowpro_data.pairs.dataset import read_frames
+from flowpro_data.pairs.interpolate import BridgeRule
 from flowpro_data.pairs.robot import RobotKinematics
 from flowpro_data.recipe import load_recipe
 from flowpro_data.sim.session import SimConfig, record_session
@@ -44,7 +46,9 @@ def test_table_follows_contract_3(built: tuple[Path, object], datasets: tuple[Pa
     path, _ = built
     table = pq.read_table(path)
     assert table.schema.names == ["episode_index", "frame_index", "chosen", "rejected", "kind", "source", "round",
-                                  "intervention_index", "align_distance", "transition_frame_index"]
+                                  "intervention_index", "align_distance", "transition_frame_index", "chosen_valid",
+                                  "rejected_valid"]
+    assert table.schema.field("chosen_valid").type == pa.int32() == table.schema.field("rejected_valid").type
     assert validate_rows(table, n=table.num_rows) == []
     meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}
     assert meta["flowpro.horizon"] == str(H) and meta["flowpro.fps"] == "30"
@@ -104,6 +108,79 @@ def test_chosen_chunk_starts_at_M_and_reaches_J(built: tuple[Path, object], data
         p_j = robot.poses(frames.state[j_row][None]).p_world_ee[0]
         dist_to_j = np.linalg.norm(p_chunk - p_j, axis=-1).max(axis=-1)
         assert dist_to_j.min() < 0.006  # the bridge reaches J (IK tolerance)
+
+
+def test_valid_lengths_end_where_the_segments_end(built: tuple[Path, object], datasets: tuple[Path, Path]) -> None:
+    """chosen_valid / rejected_valid count the real leading steps; the padding after them still holds the last
+    real command (so readers that ignore the lengths see the chunks as before)."""
+    path, _ = built
+    rollout, expert = datasets
+    rows = pq.read_table(path).to_pandas()
+    frames = read_frames(rollout, require_interventions=True)
+    sft = read_frames(expert, require_interventions=False)
+    iv = pq.read_table(rollout / "meta" / "interventions.parquet").to_pandas().set_index("intervention_index")
+
+    def held_after(chunk: np.ndarray, valid: int) -> bool:
+        return bool(np.array_equal(chunk[valid:], np.repeat(chunk[valid - 1:valid], H - valid, axis=0)))
+
+    short = {"rollback": 0, "correction": 0, "sft": 0}  # rows whose chunks end early, by where they end
+    for r in rows.itertuples():
+        chosen, rejected = np.stack(r.chosen), np.stack(r.rejected)
+        assert 1 <= r.chosen_valid <= H and 1 <= r.rejected_valid <= H
+        assert held_after(chosen, r.chosen_valid) and held_after(rejected, r.rejected_valid)
+        if r.kind == "identical":
+            last = (sft.episode_length[r.episode_index] - 1 if r.source == "sft"
+                    else int(iv.loc[r.intervention_index].correction_last_frame))
+            assert r.chosen_valid == r.rejected_valid == min(H, last - r.frame_index + 1)
+            short[r.source] += r.chosen_valid < H
+            continue
+        i = iv.loc[r.intervention_index]
+        assert r.rejected_valid == min(H, int(i.negative_last_frame) - r.frame_index + 1)  # tau_l ends there
+        short["rollback"] += r.rejected_valid < H
+        # chosen: tau_w's commands after J run up to its last frame at step chosen_valid - 1
+        start_w = frames.episode_start[int(i.correction_episode_index)]
+        last, j = int(i.correction_last_frame), int(r.transition_frame_index)
+        if r.chosen_valid < H:  # (tau_w is rarely that short here; tests/pairs/test_chunks.py covers it)
+            n_b = r.chosen_valid - 1 - (last - j)  # the step at which the chunk is on J
+            assert n_b >= BridgeRule().min_bridge
+            k = np.arange(n_b + 1, r.chosen_valid)
+            np.testing.assert_array_equal(chosen[k], frames.action[start_w + j + k - n_b].astype(np.float32))
+    assert all(n > 0 for n in short.values()), short  # every kind of segment end occurs in this dataset
+
+
+def test_chosen_chunks_lead_the_state_as_recorded_commands_do(built: tuple[Path, object],
+                                                               datasets: tuple[Path, Path]) -> None:
+    """A recorded command leads the measured state by about one servo time constant, and so must chosen[0].
+
+    The lead of a chunk over its state M is the time shift tau that best aligns the state trajectory to the
+    chunk's first command, to first order: tau = <a_0 - q_M, qdot_M> / |qdot_M|^2, the least-squares
+    solution of q_M + tau qdot_M = a_0, with q_M the measured arm joints at M and qdot_M their central
+    difference over M's neighbouring frames (rad/s; grippers left out, states moving at >= 0.3 rad/s only).
+    For a first-order servo qdot = (a - q) / T_c it is T_c. The median over chosen chunks must be within
+    20 % of the median over correction chunks (recorded operator commands)."""
+    path, _ = built
+    rollout, _ = datasets
+    rows = pq.read_table(path).to_pandas()
+    frames = read_frames(rollout, require_interventions=True)
+    robot = RobotKinematics.from_recipe(RECIPE, frames.state_names, "test")
+    cols = np.concatenate(robot.joint_cols)
+
+    def leads(kind_rows: object) -> np.ndarray:
+        out = []
+        for r in kind_rows.itertuples():  # type: ignore[attr-defined]
+            start, n = frames.episode_start[r.episode_index], frames.episode_length[r.episode_index]
+            if not 1 <= r.frame_index < n - 1:
+                continue
+            i = start + r.frame_index
+            qd = (frames.state[i + 1, cols] - frames.state[i - 1, cols]) * frames.fps / 2
+            if np.linalg.norm(qd) >= 0.3:
+                out.append(float((np.asarray(r.chosen[0])[cols] - frames.state[i, cols]) @ qd / (qd @ qd)))
+        return np.asarray(out)
+
+    chosen, correction = leads(rows[rows.kind == "preference"]), leads(rows[rows.source == "correction"])
+    assert len(chosen) >= 20 and len(correction) >= 20
+    assert 0.03 < np.median(correction) < 0.12  # about the simulator's 65 ms servo time constant
+    assert abs(np.median(chosen) / np.median(correction) - 1) <= 0.2, (np.median(chosen), np.median(correction))
 
 
 def test_cli_summary_and_existing_round(datasets: tuple[Path, Path], capsys: pytest.CaptureFixture[str]) -> None:
