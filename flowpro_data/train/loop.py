@@ -43,7 +43,7 @@ from flowpro_data.train.data import (
     round_buffers,
 )
 from flowpro_data.train.distributed import Dist
-from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS, LossWeights
+from flowpro_data.train.objective import LossWeights, method_problem, method_spec
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 from flowpro_data.train.rollout import ChunkPolicy, EvalResult, evaluate
 from flowpro_data.train.trainer import TrainConfig, TupleSet, train_round
@@ -82,7 +82,8 @@ class LoopConfig:
     """(t, eps) draws per tuple in the fine-tuning rounds (shared by chosen, rejected, policy, reference)."""
     sft_k_draws: int = 1
     """Draws per tuple in round 0: plain behaviour cloning needs no shared draws, so more steps for the cost."""
-    beta: float = 10.0
+    beta: float | None = None
+    """Implicit-reward scale; None: the method's default (``objective.METHOD_TABLE``)."""
     lambda_pro: float = 1.0
     lambda_sft: float = 1.0
     stride: int = 1
@@ -109,9 +110,7 @@ class LoopConfig:
     machine made a step 9x slower (measured: 53 ms vs 484 ms)."""
 
     def __post_init__(self) -> None:
-        problems = []
-        if self.method not in METHODS:
-            problems.append(f"method {self.method!r} (valid: {', '.join(METHODS)})")
+        problems = [p for p in (method_problem(self.method),) if p]
         if self.reference not in ("sft", "previous"):
             problems.append(f"reference {self.reference!r} (valid: sft, previous)")
         for name in ("rounds", "expert_episodes", "rollout_episodes", "sft_steps", "round_steps", "batch_size",
@@ -268,7 +267,7 @@ class SimLoop:
             buffers = self.buffers(k, d / "dataset")
             rec.tuples = {b: len(v) for b, v in buffers.items()}
             reference = None
-            if cfg.method in PREFERENCE_METHODS:
+            if method_spec(cfg.method).needs_reference:
                 reference, _ = load_checkpoint(sft_ckpt if cfg.reference == "sft" else previous)
                 reference.requires_grad_(False).eval()
             self.echo(f"round {k}: {cfg.method} on {', '.join(f'{b} {n}' for b, n in rec.tuples.items())} tuples")
@@ -286,7 +285,7 @@ class SimLoop:
         earlier = [(round_dir(self.cfg.out, j) / "dataset", j) for j in range(1, k)
                    if pairs_path(round_dir(self.cfg.out, j) / "dataset", j).exists()]
         sft_root = self.sft_dataset()
-        dagger = self.cfg.method == "dagger"
+        corrections_only = method_spec(self.cfg.method).corrections_only
         if not pairs_path(dataset, k).exists():
             try:
                 build_pairs(BuildConfig(dataset=dataset, round=k, recipe=self.recipe, sft=sft_root,
@@ -295,11 +294,11 @@ class SimLoop:
                 if "no interventions" not in str(exc):
                     raise
                 self.echo(f"round {k}: the operator did not intervene; training on earlier rounds and SFT data")
-                out = round_buffers(None, k, earlier=earlier, corrections_only=dagger, vision=self.vision)
+                out = round_buffers(None, k, earlier=earlier, corrections_only=corrections_only, vision=self.vision)
                 out["sft"] = demonstration_tuples(read_policy_frames(sft_root), self.recipe.chunk_horizon,
                                                   self.cfg.stride, vision=self.vision)
                 return out
-        return round_buffers(dataset, k, earlier=earlier, corrections_only=dagger, vision=self.vision)
+        return round_buffers(dataset, k, earlier=earlier, corrections_only=corrections_only, vision=self.vision)
 
     # ------------------------------------------------------------------------------------------ eval
     def evaluate(self, k: int, ckpt: Path) -> list[dict[str, object]]:
@@ -340,7 +339,7 @@ def offline_round(dataset: Path, round_k: int, init: Path, out: Path, tcfg: Trai
     ``--dataset D --pairs-round K --init CKPT`` mode. Returns the new checkpoint and the buffer sizes."""
     dist = dist or Dist()
     policy, meta = load_checkpoint(init)
-    corrections_only = tcfg.method == "dagger"
+    corrections_only = method_spec(tcfg.method).corrections_only
     sft_frames = read_policy_frames(sft) if sft is not None else None
     vision = CameraInput(policy.cfg.camera, policy.cfg.image_size) if policy.cfg.camera else None
     buffers = round_buffers(dataset, round_k, corrections_only=corrections_only, sft_frames=sft_frames,
@@ -350,7 +349,7 @@ def offline_round(dataset: Path, round_k: int, init: Path, out: Path, tcfg: Trai
         raise FlowproError(f"{init} takes a {policy.cfg.state_dim}-dim input but {dataset}'s frames give {width} "
                            "(observation.state + observation.environment_state)")
     ref = None
-    if tcfg.method in PREFERENCE_METHODS:
+    if method_spec(tcfg.method).needs_reference:
         ref = copy.deepcopy(policy) if reference is None else load_checkpoint(reference)[0]
         ref.requires_grad_(False).eval()
     sizes = {b: len(v) for b, v in buffers.items()}

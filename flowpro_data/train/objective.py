@@ -1,38 +1,161 @@
-"""One optimisation step's loss for every method, over a batch of tuples and cached reference losses.
+"""One optimisation step's loss for every method, over a batch of tuples and the reference's losses.
 
-Methods (``METHODS``): sft and dagger (behaviour cloning on the chosen chunk; DAgger's data are the
-corrections), dpo (Flow-DPO), dpo_sft, pro (PRO without SFT) and rpro. Identical tuples (chosen ==
-rejected) take one chunk pass: their rejected loss *is* the chosen loss tensor, so r_w == r_l exactly and
-the contrastive gradient is exactly zero, as the paper requires.
+``METHOD_TABLE`` is the one table of training methods: each ``MethodSpec`` names its loss, whether it
+needs a frozen reference, whether it trains on the operator's corrections only (DAgger), whether it uses
+the rejected chunks, its default beta, its help text and its source. The configs' validation
+(``method_problem``), the dispatch (``method_spec``), the ``--method`` help (``methods_help``) and the
+tests all read it; an unknown method is an error that lists the valid ones.
+
+Identical tuples (chosen == rejected) take one chunk pass: their rejected loss *is* the chosen loss
+tensor and their reference losses are the same value, so r_w == r_l exactly and the contrastive gradient
+is exactly zero, as the paper requires.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, get_args
 
 import torch
 from torch import Tensor
 
-from flowpro_data.train.losses import contrastive_term, dpo_sft_loss, implicit_reward, pro_loss, rpro_loss
+from flowpro_data.errors import UsageError
+from flowpro_data.train.losses import (
+    contrastive_term,
+    dpo_sft_loss,
+    implicit_reward,
+    pro_loss,
+    rpro_loss,
+    sft_loss,
+)
 from flowpro_data.train.policy import FlowLossModel
 
-Method = Literal["sft", "dagger", "dpo", "dpo_sft", "pro", "rpro"]
-METHODS: tuple[str, ...] = get_args(Method)
-PREFERENCE_METHODS = ("dpo", "dpo_sft", "pro", "rpro")
+DEFAULT_BETA = 10.0
+"""The default beta of every preference method (not published for RPRO: sweep it per method)."""
 
 
 @dataclass(frozen=True)
 class LossWeights:
-    """beta and the lambdas (not published for RPRO: RESEARCH.md says sweep beta per method)."""
+    """beta and the lambdas. ``beta`` None: the method's ``MethodSpec.default_beta``."""
 
-    beta: float = 10.0
+    beta: float | None = None
     lambda_pro: float = 1.0
     lambda_sft: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.beta <= 0 or self.lambda_pro < 0 or self.lambda_sft < 0:
+        if (self.beta is not None and self.beta <= 0) or self.lambda_pro < 0 or self.lambda_sft < 0:
             raise ValueError(f"need beta > 0 and lambdas >= 0, got {self}")
+
+
+@dataclass(frozen=True)
+class LossTerms:
+    """What a method's loss is made of, per tuple (B,): the policy's loss on the chosen chunk and, for
+    methods that use the rejected chunks, the implicit rewards of both chunks."""
+
+    l_w: Tensor
+    r_w: Tensor | None = None
+    r_l: Tensor | None = None
+
+    def rewards(self) -> tuple[Tensor, Tensor]:
+        if self.r_w is None or self.r_l is None:
+            raise ValueError("this loss needs the implicit rewards (a method that uses the rejected chunks)")
+        return self.r_w, self.r_l
+
+
+LossFn = Callable[[LossTerms, LossWeights], Tensor]
+
+
+def _sft(terms: LossTerms, w: LossWeights) -> Tensor:
+    return sft_loss(terms.l_w)
+
+
+def _dpo(terms: LossTerms, w: LossWeights) -> Tensor:
+    return contrastive_term(*terms.rewards())
+
+
+def _dpo_sft(terms: LossTerms, w: LossWeights) -> Tensor:
+    return dpo_sft_loss(*terms.rewards(), terms.l_w, w.lambda_sft)
+
+
+def _pro(terms: LossTerms, w: LossWeights) -> Tensor:
+    return pro_loss(*terms.rewards())
+
+
+def _rpro(terms: LossTerms, w: LossWeights) -> Tensor:
+    return rpro_loss(*terms.rewards(), terms.l_w, w.lambda_pro, w.lambda_sft)
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One training method: what its loss is and what it needs."""
+
+    name: str
+    loss: LossFn
+    """The scalar loss of a batch's ``LossTerms``."""
+    uses_rejected: bool
+    """Evaluates the rejected chunks (and so the implicit rewards r_w, r_l)."""
+    needs_reference: bool
+    """Needs the frozen reference policy's losses."""
+    corrections_only: bool
+    """Trains on identical tuples only: the operator's corrections and the demonstrations, never the
+    synthetic chunks (DAgger)."""
+    default_beta: float | None
+    """beta when the configuration gives none; None for a method without implicit rewards."""
+    help: str
+    citation: str
+
+    def __post_init__(self) -> None:
+        if self.uses_rejected and not (self.needs_reference and self.default_beta is not None):
+            raise ValueError(f"method {self.name}: implicit rewards need a reference and a beta")
+
+    def beta(self, w: LossWeights) -> float | None:
+        """The beta this method trains with under ``w`` (None when it has no implicit rewards)."""
+        if self.default_beta is None:
+            return None
+        return self.default_beta if w.beta is None else w.beta
+
+
+_PAPER = "Wu et al., FlowPRO, arXiv 2606.05468"
+METHOD_TABLE: dict[str, MethodSpec] = {s.name: s for s in (
+    MethodSpec("sft", _sft, uses_rejected=False, needs_reference=False, corrections_only=False, default_beta=None,
+               help="behaviour cloning on every chosen chunk (E[l(s, a_w)])",
+               citation="flow matching, Lipman et al., arXiv 2210.02747"),
+    MethodSpec("dagger", _sft, uses_rejected=False, needs_reference=False, corrections_only=True, default_beta=None,
+               help="behaviour cloning on the operator's corrections and the demonstrations only",
+               citation="DAgger, Ross, Gordon and Bagnell, AISTATS 2011, arXiv 1011.0686"),
+    MethodSpec("dpo", _dpo, uses_rejected=True, needs_reference=True, corrections_only=False,
+               default_beta=DEFAULT_BETA, help="Flow-DPO: the contrastive term -log sigmoid(r_w - r_l) alone",
+               citation="Liu et al., arXiv 2501.13918; Diffusion-DPO, Wallace et al. 2023, arXiv 2311.12908"),
+    MethodSpec("dpo_sft", _dpo_sft, uses_rejected=True, needs_reference=True, corrections_only=False,
+               default_beta=DEFAULT_BETA, help="Flow-DPO + lambda_SFT x behaviour cloning on the chosen chunk",
+               citation=f"the DPO+SFT ablation of {_PAPER}"),
+    MethodSpec("pro", _pro, uses_rejected=True, needs_reference=True, corrections_only=False,
+               default_beta=DEFAULT_BETA, help="PRO: the contrastive and the proximal term, no SFT term",
+               citation=f"Guo, Li and Chen, NeurIPS 2025, arXiv 2505.23316; {_PAPER}"),
+    MethodSpec("rpro", _rpro, uses_rejected=True, needs_reference=True, corrections_only=False,
+               default_beta=DEFAULT_BETA, help="RPRO: lambda_PRO x L_PRO + lambda_SFT x behaviour cloning on the "
+               "chosen chunk", citation=_PAPER),
+)}
+METHODS: tuple[str, ...] = tuple(METHOD_TABLE)
+PREFERENCE_METHODS: tuple[str, ...] = tuple(m for m, s in METHOD_TABLE.items() if s.uses_rejected)
+
+
+def method_problem(name: str) -> str | None:
+    """What is wrong with ``name`` as a method (for a config's list of problems), or None."""
+    return None if name in METHOD_TABLE else f"method {name!r} (valid: {', '.join(METHODS)})"
+
+
+def method_spec(name: str) -> MethodSpec:
+    """The table's entry of ``name``; a UsageError lists the valid methods."""
+    problem = method_problem(name)
+    if problem is not None:
+        raise UsageError(f"unknown {problem}")
+    return METHOD_TABLE[name]
+
+
+def methods_help() -> str:
+    """One line per method for ``--method``'s help: name, what it trains, the source."""
+    return "\n".join(f"{s.name}: {s.help} ({s.citation})" for s in METHOD_TABLE.values())
 
 
 @dataclass(frozen=True)
@@ -62,29 +185,22 @@ class StepOutput:
 
 def method_loss(model: FlowLossModel, batch: TupleBatch, method: str, w: LossWeights) -> StepOutput:
     """The training loss of ``method`` on ``batch`` (encoder once, one chunk pass for identical tuples)."""
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+    spec = method_spec(method)
     cond = model.encode(batch.state, batch.images)
     l_w = model.chunk_losses(cond, batch.chosen, batch.t, batch.eps).mean(1)
-    if method in ("sft", "dagger"):
-        return StepOutput(l_w.mean(), l_w, None, None)
+    if not spec.uses_rejected:
+        return StepOutput(spec.loss(LossTerms(l_w), w), l_w, None, None)
     pref = ~batch.identical
     l_l = l_w
     if bool(pref.any()):
         idx = torch.nonzero(pref).squeeze(1)
         l_l_pref = model.chunk_losses(cond[idx], batch.rejected[idx], batch.t[idx], batch.eps[idx]).mean(1)
         l_l = l_w.index_put((idx,), l_l_pref)
-    r_w = implicit_reward(batch.ref_w, l_w, w.beta)
-    r_l = implicit_reward(batch.ref_l, l_l, w.beta)
-    if method == "dpo":
-        loss = contrastive_term(r_w, r_l)
-    elif method == "dpo_sft":
-        loss = dpo_sft_loss(r_w, r_l, l_w, w.lambda_sft)
-    elif method == "pro":
-        loss = pro_loss(r_w, r_l)
-    else:
-        loss = rpro_loss(r_w, r_l, l_w, w.lambda_pro, w.lambda_sft)
-    return StepOutput(loss, l_w, r_w, r_l)
+    beta = spec.beta(w)
+    assert beta is not None  # MethodSpec guarantees it for methods that use the rejected chunks
+    r_w = implicit_reward(batch.ref_w, l_w, beta)
+    r_l = implicit_reward(torch.where(batch.identical, batch.ref_w, batch.ref_l), l_l, beta)
+    return StepOutput(spec.loss(LossTerms(l_w, r_w, r_l), w), l_w, r_w, r_l)
 
 
 @torch.no_grad()

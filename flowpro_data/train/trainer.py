@@ -1,6 +1,6 @@
 """Train one round: batch-mixed tuples, cached reference losses, AdamW with warm-up and cosine decay.
 
-One trainer serves every method (``objective.METHODS``); they differ only in the loss. Per tuple, K
+One trainer serves every method (``objective.METHOD_TABLE``); they differ only in the loss. Per tuple, K
 (t, eps) draws are made once for the round and stored, the frozen reference's losses on them are cached,
 and the policy is evaluated on the same draws, so an RPRO step costs about one policy pass over the chosen
 and the rejected chunks (one for identical tuples).
@@ -24,11 +24,11 @@ from flowpro_data.pairs.mixing import BUFFERS, BatchMixSampler, MixSchedule
 from flowpro_data.train.checkpoint import load_train_state, save_train_state
 from flowpro_data.train.distributed import Dist
 from flowpro_data.train.objective import (
-    METHODS,
-    PREFERENCE_METHODS,
     LossWeights,
     TupleBatch,
     method_loss,
+    method_problem,
+    method_spec,
     reference_losses,
 )
 from flowpro_data.train.policy import FlowPolicy
@@ -59,9 +59,7 @@ class TrainConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        problems = []
-        if self.method not in METHODS:
-            problems.append(f"method {self.method!r} (valid: {', '.join(METHODS)})")
+        problems = [p for p in (method_problem(self.method),) if p]
         for name in ("steps", "batch_size", "k_draws"):
             if getattr(self, name) < 1:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -127,10 +125,11 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
     ``dist``: this process's rank under a data-parallel launcher (see ``distributed``).
     """
     dist = dist or Dist()
+    spec = method_spec(cfg.method)
     unknown = sorted(set(buffers) - set(BUFFERS))
     if unknown:
         raise ValueError(f"unknown buffer(s) {unknown}; valid: {', '.join(BUFFERS)}")
-    if cfg.method in PREFERENCE_METHODS and reference is None:
+    if spec.needs_reference and reference is None:
         raise ValueError(f"method {cfg.method} needs a reference policy")
     if cfg.batch_size % dist.world:
         raise ValueError(f"batch_size {cfg.batch_size} must be a multiple of the {dist.world} processes")
@@ -146,7 +145,7 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
     eps = torch.randn(N, cfg.k_draws, H, A, generator=g)
     chosen_n = policy.normalize_actions(data.chosen, data.state)
     rejected_n = policy.normalize_actions(data.rejected, data.state)
-    if reference is not None and cfg.method in PREFERENCE_METHODS:
+    if reference is not None and spec.needs_reference:
         ref_w, ref_l = reference_losses(reference, data.state, chosen_n, rejected_n, data.identical, t, eps,
                                         images=data.images)
     else:
@@ -203,9 +202,13 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
             record = {"round": round_k, "step": step, "method": cfg.method, "loss": loss,
                       "l_w": float(out.l_w.detach().mean()), "lr": lr_at(step, cfg), "grad_norm": float(grad_norm)}
             if out.r_w is not None and out.r_l is not None and bool(pref.any()):
-                result.r_w.append(float(out.r_w.detach()[pref].mean()))
-                result.r_l.append(float(out.r_l.detach()[pref].mean()))
-                record |= {"r_w": result.r_w[-1], "r_l": result.r_l[-1]}
+                r_w, r_l = out.r_w.detach()[pref], out.r_l.detach()[pref]
+                result.r_w.append(float(r_w.mean()))
+                result.r_l.append(float(r_l.mean()))
+                # TRL's DPO trainer logs these as rewards/margins and rewards/accuracies (over the
+                # preference tuples: identical tuples have a margin of exactly zero)
+                record |= {"r_w": result.r_w[-1], "r_l": result.r_l[-1], "reward_margin": float((r_w - r_l).mean()),
+                           "preference_accuracy": float((r_w > r_l).float().mean())}
             if metrics is not None:
                 metrics.write(json.dumps(record) + "\n")
             if save_every and (step + 1) % save_every == 0 and step + 1 < cfg.steps:

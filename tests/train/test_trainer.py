@@ -45,7 +45,7 @@ def test_sft_changes_parameters_and_lowers_the_loss(tmp_path: Path) -> None:
     assert len(lines) == 300 and {"loss", "l_w", "lr", "grad_norm"} <= set(lines[0])
 
 
-def test_rpro_round_changes_parameters_and_lowers_the_loss() -> None:
+def test_rpro_round_changes_parameters_and_lowers_the_loss(tmp_path: Path) -> None:
     torch.manual_seed(0)
     ref = FlowPolicy(CFG)
     train_round(ref, None, {"sft": toy_tuples(256, 1, True)}, 0,
@@ -57,10 +57,15 @@ def test_rpro_round_changes_parameters_and_lowers_the_loss() -> None:
     before = flat_params(policy)
     res = train_round(policy, ref, {"current": toy_tuples(128, 2, False), "sft": toy_tuples(128, 3, True)}, 1,
                       TrainConfig(method="rpro", steps=200, batch_size=20, lr=1e-3, lr_final=3e-4, warmup_steps=10,
-                                  weights=LossWeights(beta=10.0)))
+                                  weights=LossWeights(beta=10.0)), metrics_path=tmp_path / "m.jsonl")
     assert not torch.equal(before, flat_params(policy))
     assert sum(res.losses[-20:]) / 20 < sum(res.losses[:20]) / 20
     assert res.r_w and res.r_w[-1] > res.r_l[-1]  # the chosen chunk became relatively more likely
+    lines = [json.loads(x) for x in (tmp_path / "m.jsonl").read_text().splitlines()]
+    assert [x["reward_margin"] for x in lines] == pytest.approx([x["r_w"] - x["r_l"] for x in lines], abs=1e-6)
+    accuracy = [x["preference_accuracy"] for x in lines]
+    assert accuracy[0] == 0.0  # at the reference r_w = r_l: no tuple is ranked right yet
+    assert sum(accuracy[-20:]) / 20 > 0.9  # TRL's rewards/accuracies: the pairs end up ranked right
 
 
 def test_config_checks_list_every_problem() -> None:
