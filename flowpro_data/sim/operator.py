@@ -46,14 +46,27 @@ class OperatorParams:
     near_table_z_m: float = 0.06
 
 
+def cube_in_or_falling_into_bin(obs: Observation) -> bool:
+    """The task is solved or about to be: the cube is free and over the bin's footprint.
+
+    A released cube falls straight down (physics), so a free cube over the footprint is either resting
+    in the bin (``BimanualSim.success``) or falling into it.
+    """
+    return obs.cube_held_by < 0 and scene.in_bin_footprint(obs.cube_xyz_m[:2])
+
+
 def detect_failure(sim: BimanualSim, obs: Observation, was_held: bool, prm: OperatorParams) -> str | None:
     """What the operator would call a failure in this observation, or None.
 
     - a gripper closed past the cube's width without holding it (closed on air);
     - a gripper low over the table but clearly beside the cube (aiming off);
     - the cube let go outside the bin after having been held in this segment.
+
+    Never once the cube rests in or falls into the bin: an arm lingering by the bin, or a gripper
+    closing again after the release, is no failure of a solved task (a correction from there would
+    label the chunk that solved it as the rejected one).
     """
-    if obs.cube_held_by >= 0:
+    if obs.cube_held_by >= 0 or cube_in_or_falling_into_bin(obs):
         return None
     cube = obs.cube_xyz_m
     for i, gi in enumerate(sim.gripper_index):
@@ -84,9 +97,14 @@ class FailureMonitor:
         self.reason: str | None = None
 
     def update(self, obs: Observation) -> bool:
-        """True when the operator intervenes at this control step."""
+        """True when the operator intervenes at this control step (never while the cube is in or falling
+        into the bin; a failure awaiting the reaction delay is dropped then)."""
         if obs.cube_held_by >= 0:
             self._was_held = True
+        if cube_in_or_falling_into_bin(obs):  # solved meanwhile: a failure seen before is moot
+            self._fire_at_s = None
+            self.reason = None
+            return False
         if self._fire_at_s is None:
             reason = detect_failure(self.sim, obs, self._was_held, self.params)
             if reason is not None:

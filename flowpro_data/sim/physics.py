@@ -193,6 +193,33 @@ class BimanualSim:
         self._version += 1
         return self.observation()
 
+    def reset_to_state(self, q_rad: FloatArray, cube_xyz_m: FloatArray, cube_yaw_rad: float, held_by: int = -1,
+                       qd_rad_s: FloatArray | None = None) -> Observation:
+        """Put the simulator into a recorded state M; time zero, interaction on.
+
+        Args:
+            q_rad: (12,) joint positions, recipe order (clipped into the limits).
+            cube_xyz_m, cube_yaw_rad: the cube's centre (world frame, m) and yaw (rad).
+            held_by: the arm holding the cube (0 left, 1 right) or -1. A held cube keeps its pose relative
+                to that arm's EE from now on (as after a grasp at this pose); a free cube above its support
+                falls from rest on the next tick, one at its support height rests.
+            qd_rad_s: (12,) joint velocities (default zero). The servo model is first order, so the
+                velocity only shows in the next observation's ``qd_rad_s``, never in the motion.
+        """
+        if held_by not in (-1, *range(N_ARMS)):
+            raise ValueError(f"held_by must be -1 or an arm index 0..{N_ARMS - 1}, got {held_by}")
+        self.tick_count = 0
+        self.q_rad = np.clip(np.asarray(q_rad, dtype=np.float64), self.lower_rad, self.upper_rad).copy()
+        self.qd_rad_s = np.zeros(self.n_joints) if qd_rad_s is None else np.asarray(qd_rad_s, dtype=np.float64).copy()
+        self.interaction_enabled = True
+        self._version += 1
+        T = np.eye(4)
+        T[:3, :3] = scene.yaw_rotation(float(cube_yaw_rad))
+        T[:3, 3] = np.asarray(cube_xyz_m, dtype=np.float64)
+        T_ee_cube = np.linalg.inv(self.T_world_ee(held_by)) @ T if held_by >= 0 else np.eye(4)
+        self.cube = CubeState(T_world_cube=T, held_by=held_by, T_ee_cube=T_ee_cube)
+        return self.observation()
+
     def snapshot(self) -> SimSnapshot:
         return SimSnapshot(self.tick_count, self.q_rad.copy(), self.qd_rad_s.copy(), self.cube)
 

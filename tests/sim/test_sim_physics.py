@@ -152,3 +152,34 @@ def test_recipe_needs_two_arms_with_grippers() -> None:
     one_arm = type(recipe)(name="one", arms=recipe.arms[:1])
     with pytest.raises(RecipeError, match=r"exactly 2 arms with a gripper joint; found: left \(gripper gripper\)"):
         BimanualSim(one_arm)
+
+
+def test_reset_to_a_recorded_state_with_the_cube_in_hand(sim: BimanualSim) -> None:
+    """reset_to_state puts back joints, cube pose and grasp: the same state as grasping there, carried alike."""
+    cube_xy = np.array([0.20, -0.24])
+    q_open = over_point(sim, RIGHT, np.array([*cube_xy, scene.CUBE_SIZE_M / 2]), grip=1.0)
+    sim.reset(Placement(float(cube_xy[0]), float(cube_xy[1]), 0.3), q_open)
+    q_closed = q_open.copy()
+    q_closed[sim.gripper_index[RIGHT]] = sim.lower_rad[sim.gripper_index[RIGHT]]
+    for _ in range(40):
+        obs = sim.step(q_closed)
+    assert obs.cube_held_by == RIGHT
+    over_bin = over_point(sim, RIGHT, np.array([*scene.BIN_CENTER_XY_M, 0.10]), grip=0.0)
+    for _ in range(40):
+        obs = sim.step(over_bin)
+    carried = [sim.step(over_bin) for _ in range(20)]
+    state = sim.reset_to_state(obs.q_rad, obs.cube_xyz_m, obs.cube_yaw_rad, held_by=RIGHT)
+    assert state.t_s == 0.0 and state.cube_held_by == RIGHT and not state.cube_resting
+    np.testing.assert_array_equal(state.q_rad, obs.q_rad)
+    replayed = [sim.step(over_bin) for _ in range(20)]
+    for a, b in zip(carried, replayed, strict=True):
+        np.testing.assert_allclose(b.q_rad, a.q_rad, atol=1e-12)
+        np.testing.assert_allclose(b.cube_xyz_m, a.cube_xyz_m, atol=1e-9)
+    free = sim.reset_to_state(obs.q_rad, obs.cube_xyz_m, 0.0)  # the same pose, not held: it falls
+    assert free.cube_held_by == -1 and free.cube_xyz_m[2] > 0.05
+    for _ in range(40):
+        landed = sim.step(over_bin)
+    assert landed.cube_resting
+    np.testing.assert_allclose(landed.cube_xyz_m, [*obs.cube_xyz_m[:2], scene.support_height_m(obs.cube_xyz_m)])
+    with pytest.raises(ValueError, match="held_by"):
+        sim.reset_to_state(obs.q_rad, obs.cube_xyz_m, 0.0, held_by=2)
