@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from flowpro_data.console import setup_logging
 from flowpro_data.errors import FlowproError
@@ -64,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --from-lerobot: seconds of policy execution before each takeover that become "
                    "tau_l (default: the recipe's dataset.takeover_negative_s with --recipe, else 1)")
     p.add_argument("-v", "--verbose", action="count", default=0)
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("-q", "--quiet", action="store_true", help="print only errors and rejected logs (on stderr)")
     return p
 
 
@@ -85,10 +86,28 @@ def main(argv: list[str] | None = None) -> int:
     except FlowproError as exc:
         print(f"flowpro-ingest: error: {exc}", file=sys.stderr)
         return 2
-    if not args.quiet:
+    _print_outcome(report, report_path, args.quiet)
+    return report.exit_code
+
+
+def _print_outcome(report: Any, report_path: Path, quiet: bool) -> None:
+    """The summary on stdout; with -q only what went wrong, on stderr: every rejected log (or left-out
+    source episode) and every error, so a failing run is never silent (its exit status alone says little)."""
+    if not quiet:
         print(report.summary())
         print(f"report: {report_path}")
-    return report.exit_code
+        return
+    if hasattr(report, "logs"):  # an IngestReport
+        lines = [f"{r.log}: {r.status}: {e}" for r in report.logs for e in (r.errors or ["(no message)"])
+                 if r.status == "rejected" or r.errors]
+    else:  # an ImportReport (--from-lerobot)
+        lines = [f"{report.source}: left out: {r}" for r in report.rejected]
+    if report.exit_code != 0 and not report.dataset_written:
+        lines.append(f"dataset {report.dataset} was not changed")
+    for line in lines:
+        print(f"flowpro-ingest: {line}", file=sys.stderr)
+    if lines:
+        print(f"flowpro-ingest: report: {report_path}", file=sys.stderr)
 
 
 LOG_ONLY_OPTIONS = ("task", "append", "force", "codec")
@@ -125,9 +144,7 @@ def _from_lerobot(args: argparse.Namespace, report_path: Path) -> int:
     except FlowproError as exc:
         print(f"flowpro-ingest: error: {exc}", file=sys.stderr)
         return 2
-    if not args.quiet:
-        print(report.summary())
-        print(f"report: {report_path}")
+    _print_outcome(report, report_path, args.quiet)
     return report.exit_code
 
 
