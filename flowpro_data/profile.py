@@ -22,6 +22,8 @@ CAMERA_TOPIC_SUFFIX: Final = "/compressed"
 
 METADATA_NAME: Final = "flowpro"
 """Name of the MCAP metadata record holding the session's task and recipe (optional)."""
+METADATA_TASK_KEY: Final = "task"
+"""Key of the task string in that record (a recipe's ``task_metadata`` can name another record and key)."""
 
 Encoding = Literal["cdr", "json"]
 ENCODINGS: Final[tuple[Encoding, ...]] = ("cdr", "json")

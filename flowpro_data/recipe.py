@@ -105,6 +105,16 @@ class Topics:
     environment_state: tuple[str, ...] = ()
     """Optional JointState-typed topics of world state (a simulator's object poses), concatenated in order
     into ``observation.environment_state`` (lerobot's key for object state, as in pusht and aloha-sim)."""
+    joint_prefix: dict[str, str] = field(default_factory=dict)
+    """Per topic: a prefix for every joint name it publishes (bimanual rigs publish the same names per arm)."""
+    joint_rename: dict[str, dict[str, str]] = field(default_factory=dict)
+    """Per topic: published joint name -> dataset name (applied before the topic's prefix)."""
+
+    def dataset_joint_names(self, topic: str, published: tuple[str, ...]) -> tuple[str, ...]:
+        """The dataset names of the joints ``topic`` publishes: rename map first, then the prefix."""
+        rename = self.joint_rename.get(topic, {})
+        prefix = self.joint_prefix.get(topic, "")
+        return tuple(prefix + rename.get(n, n) for n in published)
 
 
 @dataclass(frozen=True)
@@ -121,6 +131,8 @@ class Recipe:
     robot_type: str | None = None
     task: str | None = None
     topics: Topics = field(default_factory=Topics)
+    task_metadata: tuple[str, str] = (profile.METADATA_NAME, profile.METADATA_TASK_KEY)
+    """(record name, key) of the MCAP metadata record (or ROS 2 bag custom_data) that holds the task."""
     cameras: dict[str, str] | None = None
     arms: tuple[ArmSpec, ...] = ()
     alignment: AlignmentWeights = field(default_factory=AlignmentWeights)
@@ -204,7 +216,15 @@ def recipe_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Recipe:
         state_joints=tuple(tp["state_joints"]) if "state_joints" in tp else None,
         action_joints=tuple(tp["action_joints"]) if "action_joints" in tp else None,
         environment_state=tuple(tp.get("environment_state", ())),
+        joint_prefix=dict(tp.get("joint_prefix", {})),
+        joint_rename={t: dict(m) for t, m in tp.get("joint_rename", {}).items()},
     )
+    tm = raw.get("task_metadata", {})
+    joint_topics = {*topics.state, *topics.action, *topics.environment_state}
+    stray = sorted((set(topics.joint_prefix) | set(topics.joint_rename)) - joint_topics)
+    if stray:
+        raise RecipeError(f"recipe {source}: topics.joint_prefix / joint_rename name topic(s) {stray} that are not "
+                          f"state, action or environment_state topics ({sorted(joint_topics)})")
     arms = []
     for a in raw.get("arms", []):
         if not a.get("robot") and not a.get("urdf"):
@@ -227,6 +247,7 @@ def recipe_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Recipe:
         chunk_horizon=ds.get("chunk_horizon", DEFAULT_CHUNK_HORIZON),
         takeover_negative_s=float(ds.get("takeover_negative_s", 1.0)), robot_type=raw.get("robot_type"),
         task=raw.get("task"), topics=topics,
+        task_metadata=(tm.get("record", profile.METADATA_NAME), tm.get("key", profile.METADATA_TASK_KEY)),
         cameras=dict(raw["cameras"]) if "cameras" in raw else None, arms=tuple(arms),
         alignment=AlignmentWeights(**raw.get("alignment", {})), video=video, source=source,
     )

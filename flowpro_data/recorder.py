@@ -108,6 +108,10 @@ class Recorder:
         self._writer.add_message(channel_id=channel, log_time=int(t_ns), publish_time=int(stamp_ns),
                                  sequence=seq, data=data)
 
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        """One more MCAP metadata record (other stacks keep e.g. their task in a record of their own)."""
+        self._writer.add_metadata(name, {str(k): str(v) for k, v in values.items()})
+
     # ----------------------------------------------------------------------------------- streams
     def joint_state(self, t_ns: int, names: Sequence[str], position: Sequence[float] | np.ndarray,
                     velocity: Sequence[float] | np.ndarray | None = None, *, stamp_ns: int | None = None,

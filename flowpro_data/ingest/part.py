@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from flowpro_data import profile
 from flowpro_data.console import get_logger
 from flowpro_data.errors import FlowproError, LogError
 from flowpro_data.ingest.reader import Decoders, LogReader
@@ -86,9 +85,10 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
     pieces: list[_Piece] = []
     for ep in plan.episodes:
         if ep.task is None:
-            raise LogError("the log has no events and no task: pass --task, set 'task' in the recipe, or "
-                           f"record an MCAP metadata record {profile.METADATA_NAME!r} with a 'task' key",
-                           path=source.name)
+            record, key = recipe.task_metadata
+            raise LogError("the log has no events and no task: pass --task, set 'task' in the recipe, record "
+                           f"an MCAP metadata record {record!r} with a {key!r} key, or name the record and key "
+                           "that hold the task in the recipe's [task_metadata]", path=source.name)
         for si in range(len(ep.segments)):
             pieces += resample_segment(ep, si, streams, recipe, opts, warnings)
     interventions = _locate_interventions(plan.episodes, pieces, warnings)
@@ -103,8 +103,10 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
 
 
 def _default_task(opts: IngestOptions, streams: LogStreams) -> str | None:
-    """The task of logs without episode_start events: --task, then MCAP metadata, then the recipe."""
-    meta_task = streams.metadata.get(profile.METADATA_NAME, {}).get("task")
+    """The task of logs without episode_start events (an episode_start's own task always wins): --task, then
+    the log's metadata record and key that the recipe's ``task_metadata`` names, then the recipe's task."""
+    record, key = opts.recipe.task_metadata
+    meta_task = streams.metadata.get(record, {}).get(key)
     return opts.task or meta_task or opts.recipe.task
 
 

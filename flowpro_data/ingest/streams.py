@@ -219,6 +219,12 @@ def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
     state = _ordered(state, recipe.expected_state_joints, "state", path)
     action = _ordered(action, recipe.expected_action_joints, "action", path)
     environment = [_finish_joint(joints[t], recipe, path) for t in recipe.topics.environment_state if t in topics]
+    check_unique_names(environment, "environment state", path)
+    for topic, rename in recipe.topics.joint_rename.items():
+        unknown = sorted(set(rename) - set(joints[topic].names or ())) if topic in joints else []
+        if topic in joints and joints[topic].names is not None and unknown:
+            warnings.append(f"file {path}, topic {topic}: the recipe renames joint(s) {unknown} that the topic "
+                            f"does not publish (it publishes {list(joints[topic].names or ())})")
     cameras = []
     for topic, acc in cams.items():
         if acc.shape is None:
@@ -337,15 +343,51 @@ def _event(info: ChannelInfo, msg: Any) -> RawEvent:
 
 
 def _finish_joint(acc: _JointAcc, recipe: Recipe, path: str) -> JointSeries:
+    """The topic's series under its dataset joint names (the recipe's per-topic rename map and prefix)."""
     if acc.names is None:
         raise MissingTopicError("no decodable JointState message", path=path, topic=acc.topic)
-    return JointSeries(acc.topic, acc.names, np.asarray(acc.t, dtype=np.int64),
+    names = recipe.topics.dataset_joint_names(acc.topic, acc.names)
+    return JointSeries(acc.topic, names, np.asarray(acc.t, dtype=np.int64),
                        np.asarray(acc.q, dtype=np.float64).reshape(len(acc.t), len(acc.names)))
+
+
+def suggested_prefix(topic: str) -> str:
+    """A joint-name prefix for ``topic``: its first path segment (/left/joint_states -> left_)."""
+    parts = [p for p in topic.split("/") if p]
+    return ("_".join(parts[:1]) or "topic") + "_"
+
+
+def check_unique_names(series: list[JointSeries], role: str, path: str) -> None:
+    """JointNameError when one dataset feature would hold a joint name twice, suggesting per-topic prefixes."""
+    first_topic: dict[str, str] = {}
+    repeats: list[str] = []
+    clash_topics: dict[str, None] = {}
+    for s in series:
+        for n in s.names:
+            if n in first_topic:
+                repeats.append(f"{n!r} on {first_topic[n]} and {s.topic}")
+                clash_topics.update(dict.fromkeys((first_topic[n], s.topic)))
+            else:
+                first_topic[n] = s.topic
+    if not repeats:
+        return
+    if len(clash_topics) > 1:
+        prefixes = {t: suggested_prefix(t) for t in clash_topics}
+        if len(set(prefixes.values())) < len(prefixes):
+            prefixes = {t: f"{suggested_prefix(t)[:-1]}{i}_" for i, t in enumerate(clash_topics)}
+        hint = ("give each topic a prefix in the recipe: [topics.joint_prefix] "
+                + ", ".join(f'"{t}" = "{p}"' for t, p in prefixes.items()))
+    else:
+        hint = "rename the repeated joints of that topic in the recipe's [topics.joint_rename]"
+    raise JointNameError(f"{role} joint names repeat: {'; '.join(repeats[:6])}"
+                         + (f" (and {len(repeats) - 6} more)" if len(repeats) > 6 else "") + f"; {hint}",
+                         path=path, topic=",".join(clash_topics))
 
 
 def _ordered(series: list[JointSeries], expected: tuple[str, ...] | None, role: str, path: str
              ) -> list[JointSeries]:
     """Check the concatenated joint names against the recipe and reorder each topic's columns to it."""
+    check_unique_names(series, role, path)
     found = [n for s in series for n in s.names]
     if expected is None:
         return series
