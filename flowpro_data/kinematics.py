@@ -19,18 +19,16 @@ when the model is built); it rounds every configuration the same whatever else i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import dataclass, fields
 
 import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
 from flowpro_data.errors import RecipeError
-from flowpro_data.recipe import ArmSpec
+from flowpro_data.recipe import IK_MODES, ArmSpec, IkMode
 
 FloatArray = NDArray[np.float64]
-IkMode = Literal["pose", "position"]
 
 
 class ArmModel:
@@ -47,6 +45,7 @@ class ArmModel:
             without a gripper joint).
         T_world_base: (4, 4) homogeneous pose of the URDF root in the world frame.
         ee_frame_id: Pinocchio frame id of ``spec.ee_frame``.
+        ik_mode: the IK mode for this arm's targets (the recipe's ``ik_mode``, or derived from its DOF).
     """
 
     def __init__(self, spec: ArmSpec) -> None:
@@ -80,6 +79,7 @@ class ArmModel:
         self.gripper_q_index: int | None = (
             int(model.joints[model.getJointId(spec.gripper_joint)].idx_q) if spec.gripper_joint else None)
         self.n_joints = len(spec.joints)
+        self.ik_mode: IkMode = spec.resolved_ik_mode
         self.lower_rad: FloatArray = np.asarray(model.lowerPositionLimit, dtype=np.float64)[self.joint_q_index]
         self.upper_rad: FloatArray = np.asarray(model.upperPositionLimit, dtype=np.float64)[self.joint_q_index]
         self.velocity_limit_rad_s: FloatArray = np.asarray(
@@ -452,12 +452,6 @@ class IkResult:
     iterations: NDArray[np.int64]
 
 
-def _damped_solve(J: FloatArray, e: FloatArray, damping: float) -> FloatArray:
-    """dq = J^T (J J^T + lambda^2 I)^-1 e."""
-    A = J @ J.T + (damping**2) * np.eye(J.shape[0])
-    return J.T @ np.linalg.solve(A, e)
-
-
 _NULLSPACE_RCOND = 1e-3
 """Singular values below this fraction of the largest count as zero in the null-space projector."""
 _SECONDARY_DAMPING = 0.1
@@ -468,113 +462,6 @@ _SECONDARY_MAX_STEP_RAD = 0.05
 """Cap of one orientation step (rad): small steps keep the second-order drift of the position small."""
 _POLISH_ITERS = 10
 """The last iterations of ``position`` mode correct the position alone."""
-
-
-def _limited_step(J: FloatArray, e: FloatArray, q: FloatArray, lo: FloatArray, hi: FloatArray,
-                  damping: float) -> FloatArray:
-    """A DLS step for task (J, e) that never leaves the joint limits.
-
-    Joints the step would push past a limit are clamped there, their motion is taken out of the
-    task error, and the remaining joints are solved again (an active set, at most n passes).
-    """
-    n = len(q)
-    fixed = np.zeros(n, dtype=bool)
-    dq_fixed = np.zeros(n)
-    dq = np.zeros(n)
-    for _ in range(n):
-        free = ~fixed
-        if not free.any():
-            return dq_fixed
-        dq = dq_fixed.copy()
-        dq[free] = _damped_solve(J[:, free], e - J[:, fixed] @ dq_fixed[fixed], damping)
-        over = free & (((q + dq) < lo) | ((q + dq) > hi))
-        if not over.any():
-            return dq
-        fixed |= over
-        dq_fixed[over] = np.clip(q + dq, lo, hi)[over] - q[over]
-    return np.clip(q + dq, lo, hi) - q
-
-
-def _secondary_step(J1: FloatArray, J2: FloatArray, e2: FloatArray, q: FloatArray, lo: FloatArray,
-                    hi: FloatArray) -> FloatArray:
-    """A step toward task 2 inside task 1's null space that never leaves the joint limits.
-
-    Joints resting on a limit that the step pushes outward are left out (the null space is taken
-    over the other joints); the step is then shortened, never clamped joint by joint, so it stays
-    in the null space and the secondary task cannot undo the primary one.
-    """
-    n = len(q)
-    free = np.ones(n, dtype=bool)
-    dq = np.zeros(n)
-    for _ in range(n):
-        if not free.any():
-            return np.zeros(n)
-        A1 = J1[:, free]
-        N = np.eye(int(free.sum())) - np.linalg.pinv(A1, rcond=_NULLSPACE_RCOND) @ A1
-        dq = np.zeros(n)
-        dq[free] = N @ _damped_solve(J2[:, free] @ N, e2, _SECONDARY_DAMPING)
-        pushing = free & (((q <= lo + 1e-9) & (dq < 0)) | ((q >= hi - 1e-9) & (dq > 0)))
-        if not pushing.any():
-            break
-        free &= ~pushing
-    with np.errstate(divide="ignore", invalid="ignore"):
-        room = np.where(dq > 0, (hi - q) / dq, np.where(dq < 0, (lo - q) / dq, np.inf))
-    return float(min(1.0, max(0.0, np.min(room)))) * dq
-
-
-def _rotation_error(R_target: FloatArray, R: FloatArray) -> FloatArray:
-    """World-frame rotation vector taking R to R_target: log(R_target R^T), rad."""
-    return np.asarray(pin.log3(R_target @ R.T))
-
-
-def _solve_one(arm: ArmModel, p_target: FloatArray, R_target: FloatArray | None, q0: FloatArray,
-               mode: IkMode, prm: IkParams) -> tuple[FloatArray, float, float, float, bool, int]:
-    """IK for one target from seed q0: (q, residual, pos_err_m, rot_err_rad, success, iterations)."""
-    q = arm.clip(q0.astype(np.float64, copy=True))
-    lo, hi = arm.lower_rad, arm.upper_rad
-    w = prm.rot_weight_m_per_rad
-    full_pose = mode == "pose" and R_target is not None
-    secondary_done = False
-    pos_err = rot_err = float("nan")
-    it = 0
-    for it in range(prm.max_iters + 1):
-        p, R, J = arm.ee_pose_and_jacobian(q)
-        e_p = p_target - p
-        e_r = _rotation_error(R_target, R) if R_target is not None else None
-        pos_err = float(np.linalg.norm(e_p))
-        rot_err = float(np.linalg.norm(e_r)) if e_r is not None else float("nan")
-        if it == prm.max_iters or (full_pose and pos_err < prm.tol_pos_m and rot_err < prm.tol_rot_rad):
-            break
-        if full_pose:
-            assert e_r is not None
-            dq = _limited_step(np.vstack([J[:3], w * J[3:]]), np.concatenate([e_p, w * e_r]), q, lo, hi,
-                               prm.damping)
-        else:
-            # Position first; the orientation (if given) only in the position task's null space,
-            # in short steps; the last iterations polish the position alone.
-            dq = _limited_step(J[:3], e_p, q, lo, hi, prm.damping) if pos_err >= prm.tol_pos_m else 0 * q
-            secondary = e_r is not None and not secondary_done and it < prm.max_iters - _POLISH_ITERS
-            if secondary:
-                assert e_r is not None
-                dq2 = _secondary_step(J[:3], J[3:], e_r - J[3:] @ dq, q + dq, lo, hi)
-                size = float(np.max(np.abs(dq2)))
-                if size < _SECONDARY_STEP_TOL:
-                    secondary_done = True
-                else:
-                    dq = dq + dq2 * min(1.0, _SECONDARY_MAX_STEP_RAD / size)
-            if pos_err < prm.tol_pos_m and not secondary:
-                break
-        step = float(np.max(np.abs(dq)))
-        if step > prm.max_step_rad:
-            dq = dq * (prm.max_step_rad / step)
-        q = np.clip(q + dq, lo, hi)
-    if full_pose:
-        residual = float(np.hypot(pos_err, w * rot_err))
-        ok = pos_err < prm.tol_pos_m and rot_err < prm.tol_rot_rad
-    else:
-        residual = pos_err
-        ok = pos_err < prm.tol_pos_m
-    return q, residual, pos_err, rot_err, ok, it
 
 
 def rotation_log(R: FloatArray) -> FloatArray:
@@ -724,8 +611,8 @@ def _solve_batch(arm: ArmModel, p_target: FloatArray, R_target: FloatArray | Non
                  prm: IkParams) -> IkResult:
     """IK for N independent targets (N, 3) / (N, 3, 3), each from its own seed q0 (N, n).
 
-    The damped least-squares iteration of :func:`solve_ik`, run for every target at once: one batched
-    FK/Jacobian and one stacked linear solve per iteration; a target leaves the batch when it stops.
+    The damped least-squares iteration of :func:`solve_ik_batch`, run for every target at once: one
+    batched FK/Jacobian and one stacked linear solve per iteration; a target leaves the batch when it stops.
     """
     N = len(p_target)
     lo, hi = arm.lower_rad, arm.upper_rad
@@ -800,8 +687,8 @@ def _solve_batch(arm: ArmModel, p_target: FloatArray, R_target: FloatArray | Non
 
 def _ik_inputs(arm: ArmModel, p_world_target: FloatArray, R_world_target: FloatArray | None, mode: str
                ) -> tuple[FloatArray, FloatArray | None]:
-    if mode not in ("pose", "position"):
-        raise ValueError(f"unknown IK mode {mode!r}; valid: pose, position")
+    if mode not in IK_MODES:
+        raise ValueError(f"unknown IK mode {mode!r}; valid: {', '.join(IK_MODES)}")
     p_t = np.asarray(p_world_target, dtype=np.float64).reshape(-1, 3)
     R_t = None if R_world_target is None else np.asarray(R_world_target, dtype=np.float64).reshape(-1, 3, 3)
     if R_t is not None and len(R_t) != len(p_t):
@@ -813,10 +700,25 @@ def solve_ik_batch(arm: ArmModel, p_world_target: FloatArray, R_world_target: Fl
                    q_seed: FloatArray, *, mode: IkMode = "pose", params: IkParams | None = None) -> IkResult:
     """Damped least-squares IK for N independent EE targets, each from its own seed, solved together.
 
-    The same solver as :func:`solve_ik` (see there for ``mode`` and ``params``), and the same result
-    per target up to floating-point rounding, but every target is seeded from its row of ``q_seed``
-    (N, n) instead of the previous solution, so all of them can be iterated at once: a batch costs
-    little more than a single target. ``p_world_target`` (N, 3), ``R_world_target`` (N, 3, 3) or None.
+    Args:
+        arm: the arm model.
+        p_world_target: (N, 3) target EE positions in the world frame, m.
+        R_world_target: (N, 3, 3) target EE orientations in the world frame, or None (position only).
+        q_seed: (N, n) rad, the seed of each target.
+        mode: one of :data:`flowpro_data.recipe.IK_MODES`. ``"pose"`` minimises position and
+            orientation error together (6-D, the rotation weighted by ``params.rot_weight_m_per_rad``);
+            use it for 6+ DOF arms (UR5, Panda) or targets known to be reachable. ``"position"`` is for
+            5-DOF arms such as the SO-101, which cannot reach every orientation: the position is solved
+            exactly (the primary task) and the orientation, if given, is approached as far as the
+            remaining freedom allows, through the null space of the position Jacobian, so it never
+            costs position accuracy. Success then means the position tolerance is met. A recipe's arm
+            names its mode (``ik_mode``, :attr:`ArmModel.ik_mode`).
+        params: solver settings.
+
+    Every iterate is clipped into the joint limits, and joints resting on a limit that the step
+    pushes further are frozen for that step, so solutions always respect the limits. All targets are
+    iterated at once (one batched FK/Jacobian and one stacked solve per iteration), so a batch costs
+    little more than one target, and a target's result does not depend on the others in the batch.
     """
     prm = params or IkParams()
     p_t, R_t = _ik_inputs(arm, p_world_target, R_world_target, mode)
@@ -826,36 +728,20 @@ def solve_ik_batch(arm: ArmModel, p_world_target: FloatArray, R_world_target: Fl
 
 def solve_ik(arm: ArmModel, p_world_target: FloatArray, R_world_target: FloatArray | None,
              q_seed: FloatArray, *, mode: IkMode = "pose", params: IkParams | None = None) -> IkResult:
-    """Damped least-squares IK for a sequence of EE targets, each seeded from the previous solution.
+    """IK for a sequence of T EE targets, each seeded from the previous solution (a trajectory).
 
-    Args:
-        arm: the arm model.
-        p_world_target: (T, 3) target EE positions in the world frame, m.
-        R_world_target: (T, 3, 3) target EE orientations in the world frame, or None (position only).
-        q_seed: (n,) rad, the seed of the first target (typically the current joint state).
-        mode: ``"pose"`` minimises position and orientation error together (6-D, the rotation
-            weighted by ``params.rot_weight_m_per_rad``); use it for 6+ DOF arms (UR5, Panda) or
-            targets known to be reachable. ``"position"`` is for 5-DOF arms such as the SO-101, which
-            cannot reach every orientation: the position is solved exactly (the primary task) and the
-            orientation, if given, is approached as far as the remaining freedom allows, through the
-            null space of the position Jacobian, so it never costs position accuracy. Success then
-            means the position tolerance is met.
-        params: solver settings.
-
-    Every iterate is clipped into the joint limits, and joints resting on a limit that the step
-    pushes further are frozen for that step, so solutions always respect the limits.
+    :func:`solve_ik_batch` on one target at a time: target t starts from the solution of target t - 1,
+    the first from ``q_seed`` (n,) rad. ``p_world_target`` (T, 3), ``R_world_target`` (T, 3, 3) or None;
+    ``mode`` and ``params`` as there. Seeding from the previous solution is what keeps DLS on one branch
+    of the IK along a path (from the neutral pose it converges poorly).
     """
     prm = params or IkParams()
     p_t, R_t = _ik_inputs(arm, p_world_target, R_world_target, mode)
-    q_prev = np.asarray(q_seed, dtype=np.float64).reshape(arm.n_joints)
-    T = len(p_t)
-    q_out = np.empty((T, arm.n_joints))
-    residual, pos_err, rot_err = np.empty(T), np.empty(T), np.empty(T)
-    success = np.zeros(T, dtype=bool)
-    iters = np.zeros(T, dtype=np.int64)
-    for t in range(T):
-        q_prev, residual[t], pos_err[t], rot_err[t], success[t], iters[t] = _solve_one(
-            arm, p_t[t], None if R_t is None else R_t[t], q_prev, mode, prm)
-        q_out[t] = q_prev
-    return IkResult(q_rad=q_out, residual=residual, pos_err_m=pos_err, rot_err_rad=rot_err, success=success,
-                    iterations=iters)
+    q_prev = np.asarray(q_seed, dtype=np.float64).reshape(1, arm.n_joints)
+    steps: list[IkResult] = []
+    for t in range(len(p_t)):
+        steps.append(_solve_batch(arm, p_t[t:t + 1], None if R_t is None else R_t[t:t + 1], q_prev, mode, prm))
+        q_prev = steps[-1].q_rad
+    if not steps:
+        return _solve_batch(arm, p_t, R_t, np.zeros((0, arm.n_joints)), mode, prm)
+    return IkResult(*(np.concatenate([getattr(r, f.name) for r in steps]) for f in fields(IkResult)))

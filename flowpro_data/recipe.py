@@ -10,7 +10,7 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, cast
 
 import jsonschema
 
@@ -52,9 +52,30 @@ H264_VIDEO = VideoSettings(codec="h264", crf=23, preset="veryfast", gop=2)
 """The faster option: H.264 (libx264, veryfast). Decodes everywhere; files about 1.5-2x larger."""
 
 
+IkMode = Literal["position", "pose"]
+IK_MODES: dict[str, str] = {
+    "position": "position first, orientation only in the position task's null space (arms under 6 DOF, "
+                "e.g. the 5-DOF SO-101, which cannot reach every orientation)",
+    "pose": "position and orientation together, 6-D (arms of 6 or more DOF, e.g. UR5, Panda)",
+}
+"""The IK modes an arm can name (``ik_mode`` in a recipe's [[arms]]): the one table that the recipe
+check, the schema test, the solver (kinematics.solve_ik_batch) and the docs read."""
+FULL_POSE_MIN_DOF = 6
+"""Arms with at least this many joints (gripper excluded) default to ``pose``, the others to ``position``."""
+
+
+def default_ik_mode(n_joints: int) -> IkMode:
+    """The IK mode an arm of ``n_joints`` DOF gets when its recipe names none."""
+    return "pose" if n_joints >= FULL_POSE_MIN_DOF else "position"
+
+
 @dataclass(frozen=True)
 class ArmSpec:
-    """One arm: its kinematic model, end-effector frame, joints, gripper and base pose."""
+    """One arm: its kinematic model, end-effector frame, joints, gripper, base pose and IK mode.
+
+    ``ik_mode`` None means: derived from the arm's DOF (:func:`default_ik_mode`); read the effective
+    mode from :attr:`resolved_ik_mode`.
+    """
 
     name: str
     ee_frame: str
@@ -66,6 +87,17 @@ class ArmSpec:
     gripper_range: tuple[float, float] = (0.0, 1.0)
     base_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
     base_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ik_mode: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.ik_mode is not None and self.ik_mode not in IK_MODES:
+            raise RecipeError(f"arm {self.name!r}: unknown ik_mode {self.ik_mode!r}; valid: "
+                              + "; ".join(f"{k} ({v})" for k, v in IK_MODES.items()))
+
+    @property
+    def resolved_ik_mode(self) -> IkMode:
+        """``ik_mode`` as given, else ``pose`` for 6+ joints and ``position`` below (the gripper not counted)."""
+        return cast(IkMode, self.ik_mode) if self.ik_mode is not None else default_ik_mode(len(self.joints))
 
     @property
     def dataset_joint_names(self) -> tuple[str, ...]:
@@ -86,7 +118,7 @@ class ArmSpec:
 
 @dataclass(frozen=True)
 class AlignmentWeights:
-    """Weights of d = w_p ||dp|| + w_q d_geo(R, R') + w_g |dg| (RESEARCH.md, Smooth Interpolation)."""
+    """Weights of d = w_p ||dp|| + w_q d_geo(R, R') + w_g |dg| (FlowPRO, arXiv 2606.05468)."""
 
     w_p: float = 1.0
     w_q: float = 0.5
@@ -214,6 +246,7 @@ def recipe_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Recipe:
             urdf=a.get("urdf"), joint_prefix=a.get("joint_prefix", ""), gripper_joint=a.get("gripper_joint"),
             gripper_range=tuple(a.get("gripper_range", (0.0, 1.0))),
             base_xyz=tuple(a.get("base_xyz", (0.0, 0.0, 0.0))), base_rpy=tuple(a.get("base_rpy", (0.0, 0.0, 0.0))),
+            ik_mode=a.get("ik_mode"),
         ))
     names = [n for arm in arms for n in arm.dataset_joint_names]
     if len(set(names)) != len(names):

@@ -143,9 +143,9 @@ def test_ik_round_trip_full_pose(arm: ArmModel, seed: int) -> None:
     seed_q = arm.clip(q_true + np.random.default_rng(seed + 1).uniform(-0.3, 0.3, arm.n_joints))
     sol = solve_ik(arm, p, R, seed_q, mode="pose")
     assert sol.success.all()
-    p2, R2 = fk(arm, sol.q_rad)
-    np.testing.assert_allclose(p2, p, atol=1e-4)
-    assert np.linalg.norm(pin.log3(R2[0] @ R[0].T)) < 1e-3
+    p2, R2 = arm.ee_pose(sol.q_rad[0])  # Pinocchio's FK, not the solver's numpy chain
+    np.testing.assert_allclose(p2, p[0], atol=1e-4)
+    assert np.linalg.norm(pin.log3(R2 @ R[0].T)) < 1e-3
     assert sol.residual[0] < 2e-4
 
 
@@ -267,20 +267,35 @@ def _ik_problems(arm: ArmModel, n: int, seed: int) -> tuple[np.ndarray, np.ndarr
 
 
 @pytest.mark.parametrize("mode", ["position", "pose"])
-def test_batched_ik_matches_the_per_target_solver(so101: ArmModel, ur5: ArmModel, mode: str) -> None:
+def test_ik_solutions_reach_the_targets_by_pinocchios_own_fk(so101: ArmModel, ur5: ArmModel, mode: str) -> None:
+    # The solver iterates on the numpy chain; Pinocchio's forward kinematics checks what it found.
     arm = so101 if mode == "position" else ur5
     p, R, q_seed = _ik_problems(arm, 60, seed=1)
-    params = IkParams(max_iters=30) if mode == "position" else IkParams()
-    batch = solve_ik_batch(arm, p, R, q_seed, mode=mode, params=params)  # type: ignore[arg-type]
-    for t in range(len(p)):
-        one = solve_ik(arm, p[t:t + 1], R[t:t + 1], q_seed[t], mode=mode, params=params)  # type: ignore[arg-type]
-        assert batch.iterations[t] == one.iterations[0]
-        assert batch.success[t] == one.success[0]
-        np.testing.assert_allclose(batch.q_rad[t], one.q_rad[0], atol=1e-9)
-        np.testing.assert_allclose(batch.pos_err_m[t], one.pos_err_m[0], atol=1e-12)
-        np.testing.assert_allclose(batch.rot_err_rad[t], one.rot_err_rad[0], atol=1e-9)
-    assert batch.success[len(p) // 10:].mean() > 0.9  # the problems are meaningful (seeds on a limit may fail)
-    assert np.all(batch.q_rad >= arm.lower_rad) and np.all(batch.q_rad <= arm.upper_rad)
+    sol = solve_ik_batch(arm, p, R, q_seed, mode=mode)  # type: ignore[arg-type]
+    assert sol.success[len(p) // 10:].mean() > 0.9  # the problems are meaningful (seeds on a limit may fail)
+    for t in np.flatnonzero(sol.success):
+        p_pin, R_pin = arm.ee_pose(sol.q_rad[t])
+        assert np.linalg.norm(p_pin - p[t]) < IkParams().tol_pos_m
+        np.testing.assert_allclose(np.linalg.norm(p_pin - p[t]), sol.pos_err_m[t], atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(pin.log3(R[t] @ R_pin.T)), sol.rot_err_rad[t], atol=1e-9)
+        if mode == "pose":
+            assert sol.rot_err_rad[t] < IkParams().tol_rot_rad
+    assert np.all(sol.q_rad >= arm.lower_rad) and np.all(sol.q_rad <= arm.upper_rad)
+
+
+@pytest.mark.parametrize("mode", ["position", "pose"])
+def test_solve_ik_seeds_each_target_from_the_previous_solution(arm: ArmModel, mode: str) -> None:
+    # A trajectory solve is the batch solver run on one target at a time, target t seeded from solution t - 1.
+    q0, q1 = random_q(arm, 3, margin=0.4), random_q(arm, 4, margin=0.4)
+    q_path = q0 + np.linspace(0, 1, 25)[:, None] * (q1 - q0) * 0.5
+    p, R = fk(arm, q_path)
+    seq = solve_ik(arm, p, R, q_path[0] + 0.05, mode=mode)  # type: ignore[arg-type]
+    seeds = np.vstack([(q_path[0] + 0.05)[None], seq.q_rad[:-1]])
+    each = solve_ik_batch(arm, p, R, seeds, mode=mode)  # type: ignore[arg-type]
+    for f in ("q_rad", "residual", "pos_err_m", "rot_err_rad", "success", "iterations"):
+        np.testing.assert_array_equal(getattr(seq, f), getattr(each, f))
+    empty = solve_ik(arm, np.zeros((0, 3)), None, q0, mode=mode)  # type: ignore[arg-type]
+    assert empty.q_rad.shape == (0, arm.n_joints) and empty.success.shape == (0,)
 
 
 def test_batched_fk_result_does_not_depend_on_the_batch(arm: ArmModel) -> None:

@@ -40,8 +40,6 @@ class ChunkGates:
 
     max_ik_error_m: float = 0.005
     max_joint_speed_rad_s: float = 4.0
-    ik_mode: str = "position"
-    """``position`` for 5-DOF arms like the SO-101 (orientation via the null space); ``pose`` for 6+ DOF."""
 
 
 @dataclass(frozen=True)
@@ -176,7 +174,7 @@ def bridge_joints_padded(arm: ArmModel, p_target: np.ndarray, R_target: np.ndarr
     first from the start state), as a per-bridge sequence would be; the strays of all bridges are
     then solved as one more batch. Bridges of equal length share one PCHIP evaluation.
     """
-    mode = gates.ik_mode
+    mode = arm.ik_mode  # the recipe's arm names it (position-first under 6 DOF, full pose from 6)
     B, H = p_target.shape[:2]
     J = arm.n_joints
     lengths = np.asarray(lengths, dtype=np.int64)
@@ -194,7 +192,7 @@ def bridge_joints_padded(arm: ArmModel, p_target: np.ndarray, R_target: np.ndarr
         if not live.size:
             break
         pos = knot_pos[live, k]
-        res = solve_ik_batch(arm, p_target[live, pos], R_target[live, pos], seed[live], mode=mode,  # type: ignore[arg-type]
+        res = solve_ik_batch(arm, p_target[live, pos], R_target[live, pos], seed[live], mode=mode,
                              params=BRIDGE_IK)
         q_knots[live, k] = res.q_rad
         seed[live] = res.q_rad
@@ -211,7 +209,7 @@ def bridge_joints_padded(arm: ArmModel, p_target: np.ndarray, R_target: np.ndarr
     err_all = np.linalg.norm(arm.ee_poses(q_all)[0] - p_all, axis=-1)
     stray = np.flatnonzero(err_all > gates.max_ik_error_m / 2)
     if stray.size:
-        fix = solve_ik_batch(arm, p_all[stray], R_target[valid][stray], q_all[stray], mode=mode,  # type: ignore[arg-type]
+        fix = solve_ik_batch(arm, p_all[stray], R_target[valid][stray], q_all[stray], mode=mode,
                              params=BRIDGE_IK)
         q_all[stray] = fix.q_rad
         err_all[stray] = fix.pos_err_m

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import PchipInterpolator
 
-from flowpro_data.kinematics import fk, solve_ik
+from flowpro_data.kinematics import ArmModel, IkParams, fk, rotation_log, solve_ik
 from flowpro_data.pairs.chunks import (
     BRIDGE_IK,
     ChunkGates,
@@ -33,7 +33,7 @@ from flowpro_data.pairs.interpolate import (
     slerp,
 )
 from flowpro_data.pairs.robot import RobotKinematics
-from flowpro_data.recipe import load_recipe
+from flowpro_data.recipe import ArmSpec, IkMode, load_recipe
 
 RECIPE = load_recipe("sim_bimanual")
 H, FPS = RECIPE.chunk_horizon, 30
@@ -64,18 +64,17 @@ def _intervention(robot: RobotKinematics, seed: int) -> RollbackStates:
     return RollbackStates(q_l, poses_l, robot.poses(a_w), a_w, m, m_prime)
 
 
-def _bridge_reference(robot: RobotKinematics, a: int, p: np.ndarray, R: np.ndarray, q_start: np.ndarray
+def _bridge_reference(arm: ArmModel, p: np.ndarray, R: np.ndarray, q_start: np.ndarray, mode: IkMode
                       ) -> tuple[np.ndarray, np.ndarray]:
     """One bridge the straightforward way: sequential per-knot IK, SciPy's PCHIP, per-waypoint fixes."""
-    arm = robot.arms[a]
     n = len(p)
     knots = bridge_knots(n)
-    q_k = solve_ik(arm, p[knots], R[knots], q_start, mode="position", params=BRIDGE_IK).q_rad
+    q_k = solve_ik(arm, p[knots], R[knots], q_start, mode=mode, params=BRIDGE_IK).q_rad
     q = PchipInterpolator(np.array([-1, *knots], dtype=float), np.vstack([q_start[None], q_k]), axis=0)(np.arange(n))
     q = np.clip(q, arm.lower_rad, arm.upper_rad)
     err = np.linalg.norm(fk(arm, q)[0] - p, axis=-1)
     for k in np.flatnonzero(err > GATES.max_ik_error_m / 2):
-        fix = solve_ik(arm, p[k:k + 1], R[k:k + 1], q[k], mode="position", params=BRIDGE_IK)
+        fix = solve_ik(arm, p[k:k + 1], R[k:k + 1], q[k], mode=mode, params=BRIDGE_IK)
         q[k], err[k] = fix.q_rad[0], fix.pos_err_m[0]
     return q, err
 
@@ -137,7 +136,8 @@ def test_batched_bridges_match_solving_each_bridge_alone(robot: RobotKinematics)
             for a in range(2):
                 cols = robot.joint_cols[a]
                 p_t, R_t = cart.p_world_ee[:nb, a], cart.R_world_ee[:nb, a]
-                q_ref, err_ref = _bridge_reference(robot, a, p_t, R_t, q_m[cols])
+                assert robot.arms[a].ik_mode == "position"  # the SO-101 has 5 DOF and no ik_mode in the recipe
+                q_ref, err_ref = _bridge_reference(robot.arms[a], p_t, R_t, q_m[cols], "position")
                 np.testing.assert_allclose(chosen.actions[:nb, cols], q_ref, atol=1e-9)
                 q_one, err_one = bridge_joints(robot.arms[a], p_t, R_t, q_m[cols], GATES)
                 np.testing.assert_array_equal(chosen.actions[:nb, cols], q_one)
@@ -154,6 +154,32 @@ def test_batched_bridges_match_solving_each_bridge_alone(robot: RobotKinematics)
             np.testing.assert_array_equal(single.actions, chosen.actions)  # batching changes nothing
     assert checked > 40
     assert sum(c.reason is None for cs in batched for c in cs) > 0.5 * sum(len(cs) for cs in batched)
+
+
+UR5_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
+              "wrist_3_joint")
+
+
+def test_a_six_dof_arm_solves_its_bridges_in_full_pose() -> None:
+    # A UR5 with no ik_mode in its spec gets "pose" (6 DOF): its bridge is the full-pose reference, not the
+    # position-first one, and every knot meets the orientation tolerance too.
+    arm = ArmModel(ArmSpec(name="ur5", robot="ur5", ee_frame="tool0", joints=UR5_JOINTS))
+    assert arm.ik_mode == "pose"
+    q0 = np.array([0.3, -1.2, 1.4, -1.0, -1.3, 0.2])
+    path = q0 + np.linspace(0, 1, H + 1)[1:, None] * np.array([0.4, 0.3, -0.3, 0.8, 0.6, 1.0])
+    p, R = fk(arm, path)
+    q, err = bridge_joints(arm, p, R, q0, GATES)
+    q_pose, err_pose = _bridge_reference(arm, p, R, q0, "pose")
+    q_position, _ = _bridge_reference(arm, p, R, q0, "position")
+    np.testing.assert_allclose(q, q_pose, atol=1e-9)
+    np.testing.assert_allclose(err, err_pose, atol=1e-12)
+    assert np.abs(q_position - q_pose).max() > 1e-5  # the two modes give different joints: the test can tell
+    knots = bridge_knots(H)
+    rot_err = np.linalg.norm(rotation_log(R[knots] @ fk(arm, q[knots])[1].transpose(0, 2, 1)), axis=1)
+    assert rot_err.max() < IkParams().tol_rot_rad and err.max() < GATES.max_ik_error_m
+    position_first = ArmModel(ArmSpec(name="ur5", robot="ur5", ee_frame="tool0", joints=UR5_JOINTS,
+                                      ik_mode="position"))
+    np.testing.assert_allclose(bridge_joints(position_first, p, R, q0, GATES)[0], q_position, atol=1e-9)
 
 
 def test_gate_reasons_in_order(robot: RobotKinematics) -> None:
