@@ -30,7 +30,7 @@ lint: venv
 	$(PY) -m ruff format --check flowpro_data tests bench
 
 bench-ingest: venv
-	$(PY) bench/ingest/bench_ingest.py
+	$(PY) -m bench.ingest.bench_ingest
 
 clean:
 	rm -rf $(DEMO_OUT) .pytest_cache

@@ -1,10 +1,10 @@
 """Benchmark FPO against Gaussian PPO in the same harness (flowpro_data.fpo), 3 seeds each.
 
-    .venv/bin/python bench/fpo/bench_fpo.py                       # gridworld, pendulum, speed (~20 min, 2 cores)
-    .venv/bin/python bench/fpo/bench_fpo.py --only sim --sft CKPT --rpro CKPT   # the simulator part
+    .venv/bin/python -m bench.fpo.bench_fpo                       # gridworld, pendulum, speed (~20 min, 2 cores)
+    .venv/bin/python -m bench.fpo.bench_fpo --only sim --sft CKPT --rpro CKPT   # the simulator part
 
 Sections (each writes its part of bench/fpo/results.json; plots beside it):
-- gridworld: the FPO GridWorld with the reference settings (RESEARCH.md), 40,960 steps per run. Success
+- gridworld: the FPO GridWorld with the reference settings (FPO's code; docs/method.md), 40,960 steps per run. Success
   rate and episode length from uniform starts; from every cell of the saddle row y = 12 (20 episodes each)
   the share of episodes that end in each goal row, and per start cell whether both rows are reached
   (each in at least 10 % of that cell's episodes). The claim under test: FPO keeps both modes, PPO

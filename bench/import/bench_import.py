@@ -12,8 +12,8 @@ do not enter its cost; the baseline's cost is all video.
   decodes), add_frame with the labels, save_episode (PNG staging, AV1 encode with lerobot's
   defaults), finalize; timed on the first ``--baseline-frames`` frames and extrapolated per frame.
 
-    .venv/bin/python bench/import/bench_import.py                     # about 5 minutes on 2 cores
-    .venv/bin/python bench/import/bench_import.py --minutes 5 --baseline-frames 60   # quick check
+    .venv/bin/python -m bench.import.bench_import                     # about 5 minutes on 2 cores
+    .venv/bin/python -m bench.import.bench_import --minutes 5 --baseline-frames 60   # quick check
 """
 
 from __future__ import annotations
@@ -32,10 +32,8 @@ from typing import Any
 import numpy as np
 import psutil
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import synthetic
-from measure import run_measured
+from ..measure import run_measured
+from . import synthetic
 
 
 def source_dataset(work: Path, minutes: float) -> tuple[Path, dict[str, Any]]:
@@ -120,7 +118,7 @@ def main() -> int:
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     res: dict[str, Any] = {
-        "command": " ".join(["bench/import/bench_import.py", *sys.argv[1:]]), "date": time.strftime("%Y-%m-%d"),
+        "command": " ".join(["python -m bench.import.bench_import", *sys.argv[1:]]), "date": time.strftime("%Y-%m-%d"),
         "machine": f"{platform.processor() or platform.machine()}, {psutil.cpu_count()} cores, "
                    f"{psutil.virtual_memory().total / 2**30:.0f} GiB"}
     src, res["source"] = source_dataset(args.work, args.minutes)

@@ -132,7 +132,7 @@ def encode_only(jobs: list[tuple[list[bytes], np.ndarray, tuple[int, int]]], wor
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python bench/ingest/baselines.py add_frame OUT LOG...``: run the add_frame converter in a process."""
+    """``python -m bench.ingest.baselines add_frame OUT LOG...``: run the add_frame converter in a process."""
     import sys
 
     from flowpro_data.recipe import inferred_recipe

@@ -5,8 +5,8 @@ same codec settings (lerobot's defaults: AV1 via SVT-AV1, CRF 30, preset 12, GOP
 of 3-camera data (one frame = one time step with all cameras), the ratios, peak RSS for a short and a
 long log, the H.264 option, and --workers.
 
-    .venv/bin/python bench/ingest/bench_ingest.py                 # full run (about 30 minutes on 2 cores)
-    .venv/bin/python bench/ingest/bench_ingest.py --seconds 20 --long-minutes 2   # quick check
+    .venv/bin/python -m bench.ingest.bench_ingest                 # full run (about 30 minutes on 2 cores)
+    .venv/bin/python -m bench.ingest.bench_ingest --seconds 20 --long-minutes 2   # quick check
 """
 
 from __future__ import annotations
@@ -22,13 +22,11 @@ from pathlib import Path
 
 import psutil
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from baselines import encode_only, prepare_encode_only
-from measure import run_measured
-
 from flowpro_data.recipe import VideoSettings, inferred_recipe
 from flowpro_data.sim.session import SimConfig, record_session
+
+from ..measure import run_measured
+from .baselines import encode_only, prepare_encode_only
 
 EPISODE_S = 5.0  # mean simulated length of a rollout episode (measured: 6 episodes, 29.9 s), for sizing logs
 
@@ -68,7 +66,7 @@ def main() -> int:
     args = ap.parse_args()
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
-    res: dict = {"command": " ".join(["bench/ingest/bench_ingest.py", *sys.argv[1:]]),
+    res: dict = {"command": " ".join(["python -m bench.ingest.bench_ingest", *sys.argv[1:]]),
                  "machine": f"{platform.processor() or platform.machine()}, {psutil.cpu_count()} cores, "
                             f"{psutil.virtual_memory().total / 2**30:.0f} GiB", "date": time.strftime("%Y-%m-%d")}
     short = work / "short.mcap"
@@ -90,7 +88,7 @@ def main() -> int:
     print("ceiling", ceilings, flush=True)
 
     shutil.rmtree(work / "ds_add_frame", ignore_errors=True)
-    m = run_measured([sys.executable, str(Path(__file__).parent / "baselines.py"), "add_frame",
+    m = run_measured([sys.executable, "-m", "bench.ingest.baselines", "add_frame",
                       str(work / "ds_add_frame"), str(short)], env=os.environ | {"HF_HUB_OFFLINE": "1"})
     frames = frames_of(work / "ds_add_frame")
     res["add_frame"] = {"seconds": round(m.seconds, 2), "frames": frames, "fps": round(frames / m.seconds, 2),

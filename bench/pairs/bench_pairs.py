@@ -1,8 +1,8 @@
 """Benchmark pair building: vectorised alignment against a straightforward double loop, and the whole
 flowpro-build-pairs on a simulated dataset with at least 100 interventions (ingest excluded).
 
-    .venv/bin/python bench/pairs/bench_pairs.py            # about 5 minutes on 2 cores (most of it simulating)
-    .venv/bin/python bench/pairs/bench_pairs.py --build-only --repeat 2   # the build alone, twice (cached data)
+    .venv/bin/python -m bench.pairs.bench_pairs            # about 5 minutes on 2 cores (most of it simulating)
+    .venv/bin/python -m bench.pairs.bench_pairs --build-only --repeat 2   # the build alone, twice (cached data)
 
 The simulated data is cached under --work. The build's wall time is reported with the CPU time of the
 parent and of its worker processes and the load average around it: the machine may be shared.
@@ -127,7 +127,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("bench/pairs/results.json"))
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
-    res: dict = {"command": " ".join(["bench/pairs/bench_pairs.py", *sys.argv[1:]]),
+    res: dict = {"command": " ".join(["python -m bench.pairs.bench_pairs", *sys.argv[1:]]),
                  "machine": f"{platform.machine()}, {psutil.cpu_count()} cores", "date": time.strftime("%Y-%m-%d")}
     if not args.build_only:
         a, b = trajectories(args.states, args.work)

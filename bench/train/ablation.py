@@ -11,8 +11,8 @@ Protocol (every method gets the same data budget):
    against each baseline (strata = seeds; Bonferroni over the baselines, per split), the sweep table,
    training throughput per method, and a plot.
 
-    .venv/bin/python bench/train/ablation.py                 # the defaults below (about an hour on 2 cores)
-    .venv/bin/python bench/train/ablation.py --help
+    .venv/bin/python -m bench.train.ablation                 # the defaults below (about an hour on 2 cores)
+    .venv/bin/python -m bench.train.ablation --help
 
 Runs are independent processes (--jobs at a time, one torch thread each); every run resumes, so an
 interrupted ablation continues where it stopped. Results: <out>/results.json, results.md, ablation.png.
@@ -31,12 +31,12 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
+from flowpro_data.train.loop import LoopConfig, round_dir
+from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS
+from flowpro_data.train.stats import cmh_one_sided
 
-from flowpro_data.train.loop import LoopConfig, round_dir  # noqa: E402
-from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS  # noqa: E402
-from flowpro_data.train.stats import cmh_one_sided  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
+"""The repository root (where bench/_work/ and the results live)."""
 
 
 @dataclass(frozen=True)

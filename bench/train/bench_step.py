@@ -13,7 +13,7 @@ same number of action chunks. Measured here with the compact head at the simulat
 
 Steps alternate between the settings (round robin) so machine load drifts hit all of them alike.
 
-    .venv/bin/python bench/train/bench_step.py [--batch 64] [--steps 200]
+    .venv/bin/python -m bench.train.bench_step [--batch 64] [--steps 200]
 """
 
 from __future__ import annotations
@@ -27,11 +27,11 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
+from flowpro_data.train.objective import METHODS, LossWeights, TupleBatch, method_loss
+from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 
-from flowpro_data.train.objective import METHODS, LossWeights, TupleBatch, method_loss  # noqa: E402
-from flowpro_data.train.policy import FlowPolicy, PolicyConfig  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
+"""The repository root (where bench/_work/ and the results live)."""
 
 S, H, A, K = 17, 30, 12, 4
 
