@@ -27,7 +27,7 @@ from flowpro_data.fpo.ppo import PpoArgs
 log = get_logger("fpo")
 
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    # The GridWorld reference settings are the dataclasses' defaults (RESEARCH.md, FPO / GridWorld); both
+    # The GridWorld reference settings are the dataclasses' defaults (FPO's code; docs/method.md); both
     # algorithms reach 100 % success well inside 40k steps (bench/fpo).
     "gridworld": {"harness": {"total_steps": 40_960}, "fpo": {}, "ppo": {}},
     # Pendulum-v1 and other gymnasium control tasks. Not from a paper, chosen here on Pendulum (seed 0, 60k

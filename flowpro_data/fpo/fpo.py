@@ -4,7 +4,7 @@ The policy is ``flowpro_data.train.policy.FlowPolicy``, the same flow-matching h
 trains (reused, not copied). An action chunk (H, A) is sampled by integrating the velocity field from
 noise with forward Euler. For each action, N pairs (t, eps) are drawn at rollout time and stored; the CFM
 losses l_i = ||v(a_t_i, t_i | s) - (a - eps_i)||^2 on them (``FlowPolicy.chunk_losses``) stand in for
--log pi(a | s), and the PPO ratio becomes exp(L_old - L_new) (RESEARCH.md, FPO), in two variants:
+-log pi(a | s), and the PPO ratio becomes exp(L_old - L_new) (FPO; docs/method.md), in two variants:
 
 - ``ratio="mean"`` (the GridWorld reference): each difference l_old,i - l_new,i is clamped to
   [-diff_clamp, diff_clamp], the N differences are averaged, the mean is clamped to

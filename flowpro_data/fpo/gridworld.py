@@ -1,6 +1,6 @@
 """The FPO GridWorld ("two_walls"), re-implemented from its description as a gymnasium environment.
 
-RESEARCH.md (FPO, GridWorld): a 25 x 25 grid whose goal cells are the two bottom rows y in {0, 1} and the
+As in FPO's code (docs/method.md): a 25 x 25 grid whose goal cells are the two bottom rows y in {0, 1} and the
 two top rows y in {23, 24}. Reaching a goal gives +20 and ends the episode (terminated); every other step
 gives 0; an episode is truncated after 100 steps. Starts are uniform over the non-goal cells, the
 observation is (cell - 12) / 12 in [-1, 1]^2, and the 2-D continuous action is clipped to [-1, 1] and

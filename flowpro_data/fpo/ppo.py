@@ -2,7 +2,7 @@
 
 Only the policy and the ratio differ from FPO: a diagonal Gaussian over the action (normalised to the
 action space's half-range), and r = exp(log pi_new(a | s) - log pi_old(a | s)). The GridWorld reference
-baseline uses a fixed standard deviation (RESEARCH.md); its default here, sqrt(0.5) = 0.707, is the
+baseline uses a fixed standard deviation (FPO's code; docs/method.md); its default here, sqrt(0.5) = 0.707, is the
 covariance 0.5 of the PPO-for-Beginners code the GridWorld reference is built on.
 """
 

@@ -30,7 +30,7 @@ log = get_logger("ingest.from_lerobot")
 
 DEFAULT_NEGATIVE_SECONDS = 1.0
 """How much of the policy's execution before a takeover is tau_l. Not published anywhere: 1 s is about
-one action chunk (H = 50 at 50 Hz in RESEARCH.md), the part of the rollout that led into the state the
+one action chunk (H = 50 at 50 Hz in FlowPRO, arXiv 2606.05468), the part of the rollout that led into the state the
 operator rejected. A recipe-style default; change it with --negative-seconds."""
 
 

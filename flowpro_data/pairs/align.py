@@ -1,4 +1,4 @@
-"""Weighted pose alignment of the failed states tau_l to the correction tau_w (RESEARCH.md, Smooth Interpolation).
+"""Weighted pose alignment of the failed states tau_l to the correction tau_w (FlowPRO, arXiv 2606.05468).
 
 d(s, s') = sum over arms [ w_p ||p - p'||_2 + w_q d_geo(R, R') + w_g |g - g'| ]
 with p the end-effector position in m, d_geo the SO(3) geodesic angle in rad, g the gripper width

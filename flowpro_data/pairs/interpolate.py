@@ -1,6 +1,6 @@
 """Smooth Interpolation: the synthetic preferred chunk from a failed state M to the correction tau_w.
 
-The source (RESEARCH.md) fixes the shape (cubic Bezier for position, Slerp for orientation, linear for
+FlowPRO (arXiv 2606.05468; docs/method.md) fixes the shape (cubic Bezier for position, Slerp for orientation, linear for
 the gripper, then tau_w onward) but not the transition point J nor the control points. Our choices:
 
 - Control points from the local velocities, so the path is C1 at both ends:

@@ -1,4 +1,4 @@
-"""Batch-mix schedules: mini-batches with an exact composition per buffer (RESEARCH.md, batch mixing).
+"""Batch-mix schedules: mini-batches with an exact composition per buffer (FlowPRO, arXiv 2606.05468).
 
 Round 1: 80 % current preference data / 20 % SFT; rounds k >= 2: 70 % current / 15 % all earlier rounds /
 15 % SFT; the buffers are kept separate. Every batch holds exactly ``quota[b]`` items of buffer b (the

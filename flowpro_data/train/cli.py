@@ -10,7 +10,7 @@ from flowpro_data.console import setup_logging
 from flowpro_data.errors import FlowproError
 
 DESCRIPTION = """\
-Fine-tune a flow-matching action policy on intervention-and-rollback data (RESEARCH.md, RPRO).
+Fine-tune a flow-matching action policy on intervention-and-rollback data (RPRO: FlowPRO, arXiv 2606.05468).
 
 Simulator mode (default): round 0 records expert demonstrations with the built-in simulator and trains
 SFT on them; every round K then rolls out the current policy with the scripted operator intervening

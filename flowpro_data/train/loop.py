@@ -1,5 +1,5 @@
 """Round-based fine-tuning in the simulator: SFT on demonstrations, then K rounds of roll out -> ingest ->
-build pairs -> train -> evaluate (the paper's protocol; RESEARCH.md, FlowPRO / RPRO).
+build pairs -> train -> evaluate (the protocol of FlowPRO, arXiv 2606.05468).
 
 Directory layout under ``out`` (every stage writes files and is skipped when its output exists, so an
 interrupted run resumes where it stopped; training itself resumes mid-round from its saved state)::

@@ -1,4 +1,4 @@
-"""Losses as small pure functions over per-sample flow-matching losses (RESEARCH.md, FlowPRO / RPRO).
+"""Losses as small pure functions over per-sample flow-matching losses (FlowPRO / RPRO, arXiv 2606.05468).
 
 Notation: l(s, a) is the per-sample flow-matching loss E_{t,eps} ||v(a_t, t | s) - (a - eps)||^2, used as a
 -log-likelihood proxy; ``l_w``/``l_l`` of the chosen/rejected chunk under the policy, ``ref_w``/``ref_l``
@@ -15,7 +15,7 @@ from torch.nn import functional as F  # noqa: N812 (the usual torch alias)
 def flow_matching_loss(v_pred: Tensor, a: Tensor, eps: Tensor) -> Tensor:
     """Per-sample CFM loss ||v - (a - eps)||^2 averaged over the chunk's H x A entries: (...,) from (..., H, A).
 
-    RESEARCH.md: l_theta(s, a) = E_{t,eps} ||v_theta(a_t, t | s) - u||^2 with u = a - eps. The mean (not the
+    FlowPRO: l_theta(s, a) = E_{t,eps} ||v_theta(a_t, t | s) - u||^2 with u = a - eps. The mean (not the
     sum) over action entries keeps beta's scale independent of H and A.
     """
     return (v_pred - (a - eps)).pow(2).mean(dim=(-2, -1))
@@ -59,5 +59,5 @@ def dpo_sft_loss(r_w: Tensor, r_l: Tensor, l_w: Tensor, lambda_sft: float) -> Te
 
 
 def rpro_loss(r_w: Tensor, r_l: Tensor, l_w: Tensor, lambda_pro: float, lambda_sft: float) -> Tensor:
-    """L_RPRO = lambda_PRO * L_PRO + lambda_SFT * E[l_theta(s, a_w)] (RESEARCH.md)."""
+    """L_RPRO = lambda_PRO * L_PRO + lambda_SFT * E[l_theta(s, a_w)] (FlowPRO, arXiv 2606.05468)."""
     return lambda_pro * pro_loss(r_w, r_l) + lambda_sft * sft_loss(l_w)

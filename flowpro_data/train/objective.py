@@ -24,7 +24,7 @@ PREFERENCE_METHODS = ("dpo", "dpo_sft", "pro", "rpro")
 
 @dataclass(frozen=True)
 class LossWeights:
-    """beta and the lambdas (not published for RPRO: RESEARCH.md says sweep beta per method)."""
+    """beta and the lambdas (RPRO's values are not in our copy of the paper: sweep beta per method; docs/method.md)."""
 
     beta: float = 10.0
     lambda_pro: float = 1.0
