@@ -36,7 +36,8 @@ DEFAULT_BETA = 10.0
 
 @dataclass(frozen=True)
 class LossWeights:
-    """beta and the lambdas. ``beta`` None: the method's ``MethodSpec.default_beta``."""
+    """beta and the lambdas. ``beta`` None: the method's ``MethodSpec.default_beta`` (RPRO's published values are
+    not in our copy of the paper: sweep beta per method; docs/method.md)."""
 
     beta: float | None = None
     lambda_pro: float = 1.0
