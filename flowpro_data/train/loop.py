@@ -45,7 +45,7 @@ from flowpro_data.train.data import (
 from flowpro_data.train.distributed import Dist
 from flowpro_data.train.objective import LossWeights, method_problem, method_spec
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
-from flowpro_data.train.rollout import ChunkPolicy, EvalResult, evaluate
+from flowpro_data.train.rollout import ChunkPolicy, evaluate
 from flowpro_data.train.trainer import TrainConfig, TupleSet, train_round
 
 log = logging.getLogger(__name__)
@@ -71,6 +71,17 @@ class LoopConfig:
     """Policy rollouts per round, with the scripted operator intervening (the data budget per round)."""
     eval_episodes: int = 20
     """Evaluation episodes per split (in- and out-of-distribution) after every round."""
+    eval_noise_scales: tuple[float, ...] = (0.0, 1.0)
+    """Initial-noise scales the evaluation samples chunks with (``FlowPolicy.sample``): 0 is the flow's
+    deterministic mode (as FPO++ evaluates), 1 standard sampling (as the paper's robots act). Each scale is
+    evaluated on the same placements; the first is the headline (eval.json splits ``id`` and ``ood``), the
+    others are reported as ``id-noise<scale>`` and ``ood-noise<scale>``. Every entry names its
+    ``noise_scale``."""
+    rollout_noise_scale: float = 1.0
+    """Initial-noise scale of the training rollouts the operator watches. 1 (default): the policy samples
+    as the paper's robots do, so the operator corrects the failures of its whole spread (aiming off
+    because of a wide draw, not only the mode's systematic misses); 0 would show only the deterministic
+    mode's failures, the same ones on every visit of a state."""
     sft_steps: int = 4000
     round_steps: int = 1000
     batch_size: int = 64
@@ -119,6 +130,11 @@ class LoopConfig:
                 problems.append(f"{name} must be >= {0 if name == 'rounds' else 1}, got {getattr(self, name)}")
         if self.eval_episodes < 0:
             problems.append(f"eval_episodes must be >= 0, got {self.eval_episodes}")
+        scales = (*self.eval_noise_scales, self.rollout_noise_scale)
+        if not self.eval_noise_scales or any(not x >= 0 for x in scales) or \
+                len(set(self.eval_noise_scales)) != len(self.eval_noise_scales):
+            problems.append(f"eval_noise_scales must be distinct values >= 0 (at least one) and rollout_noise_scale "
+                            f">= 0, got {self.eval_noise_scales} and {self.rollout_noise_scale}")
         if (self.init is None) != (self.sft_dataset is None):
             problems.append("init and sft_dataset go together (the SFT checkpoint and the data it was trained on)")
         if problems:
@@ -262,7 +278,8 @@ class SimLoop:
                     d / "logs", self.recipe, mode="rollout", episodes=cfg.rollout_episodes,
                     seed=cfg.seed * 10 + 2 + k, time_limit_s=cfg.time_limit_s, resolution=cfg.camera_resolution,
                     policy=lambda sim: ChunkPolicy.for_sim(policy, sim, self.recipe.fps, cfg.camera_resolution,
-                                                           seed=cfg.seed * 10 + k))
+                                                           seed=cfg.seed * 10 + k,
+                                                           noise_scale=cfg.rollout_noise_scale))
                 ingest(d / "logs", d / "dataset", self.recipe, cfg.workers)
             buffers = self.buffers(k, d / "dataset")
             rec.tuples = {b: len(v) for b, v in buffers.items()}
@@ -308,15 +325,16 @@ class SimLoop:
         if self.cfg.eval_episodes == 0:
             return []
         policy, _ = load_checkpoint(ckpt)
-        results: list[EvalResult] = []
-        for ood in (False, True):
-            chunker = ChunkPolicy.for_sim(policy, self.sim, self.recipe.fps, self.cfg.camera_resolution,
-                                          seed=self.cfg.seed)
-            results.append(evaluate(self.sim, chunker, self.cfg.eval_episodes, ood=ood, seed=10_000 + self.cfg.seed,
-                                    time_limit_s=self.cfg.time_limit_s))
-        evals = [r.as_dict() for r in results]
+        evals: list[dict[str, object]] = []
+        for i, scale in enumerate(self.cfg.eval_noise_scales):
+            for ood in (False, True):
+                chunker = ChunkPolicy.for_sim(policy, self.sim, self.recipe.fps, self.cfg.camera_resolution,
+                                              seed=self.cfg.seed, noise_scale=scale)
+                res = evaluate(self.sim, chunker, self.cfg.eval_episodes, ood=ood, seed=10_000 + self.cfg.seed,
+                               time_limit_s=self.cfg.time_limit_s)
+                evals.append({**res.as_dict(), "split": res.split if i == 0 else f"{res.split}-noise{scale:g}"})
         path.write_text(json.dumps(evals, indent=1))
-        self.echo(f"round {k}: success " + ", ".join(f"{r.split} {r.successes}/{r.n}" for r in results))
+        self.echo(f"round {k}: success " + ", ".join(f"{e['split']} {e['successes']}/{e['n']}" for e in evals))
         return evals
 
     def run(self) -> list[RoundRecord]:

@@ -162,12 +162,22 @@ class FlowPolicy(nn.Module):
     # ---------------------------------------------------------------------------------- sampling
     @torch.no_grad()
     def sample(self, state: Tensor, noise: Tensor | None = None, steps: int | None = None,
-               images: Tensor | None = None) -> Tensor:
-        """Action chunks (B, H, A) in dataset units by forward Euler from t = 0 (noise) to t = 1."""
+               images: Tensor | None = None, noise_scale: float = 1.0) -> Tensor:
+        """Action chunks (B, H, A) in dataset units by forward Euler from t = 0 (noise) to t = 1.
+
+        The integration starts at a_0 = noise_scale * eps, eps the given ``noise`` (B, H, A) or a fresh
+        N(0, I) draw. ``noise_scale`` 1 samples the learned chunk distribution (standard sampling, as the
+        paper's robots act, arXiv 2606.05468); 0 integrates from a_0 = 0, the flow's deterministic mode
+        (as FPO++ evaluates, arXiv 2602.02481); values in between narrow the spread.
+        """
         steps = steps or self.cfg.euler_steps
         cond = self.encode(state, images)
         B = state.shape[0]
-        a = noise if noise is not None else torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=state.device)
+        if noise is None:
+            shape = (B, self.cfg.horizon, self.cfg.action_dim)
+            noise = torch.zeros(shape, device=state.device) if noise_scale == 0 else torch.randn(shape,
+                                                                                                device=state.device)
+        a = noise if noise_scale == 1 else noise_scale * noise
         dt = 1.0 / steps
         for k in range(steps):
             t = torch.full((B,), k * dt, device=state.device)

@@ -86,7 +86,9 @@ def test_simulator_mode_runs_round_0_and_a_round_then_resumes(tmp_path: Path,
     assert [r["round"] for r in summary] == [0, 1] and summary[1]["method"] == "rpro"
     for k in (0, 1):
         evals = json.loads((out / f"round-00{k}" / "eval.json").read_text())
-        assert [e["split"] for e in evals] == ["id", "ood"] and all(e["n"] == 1 for e in evals)
+        assert [e["split"] for e in evals] == ["id", "ood", "id-noise1", "ood-noise1"]
+        assert all(e["n"] == 1 for e in evals)
+        assert [e["noise_scale"] for e in evals] == [0.0, 0.0, 1.0, 1.0]
         assert (out / f"round-00{k}" / "checkpoint" / "model.safetensors").exists()
     assert (out / "round-001" / "dataset" / "meta" / "info.json").exists()
     lines = (out / "metrics.jsonl").read_text().count("\n")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
 from flowpro_data.recipe import load_recipe
@@ -20,7 +21,7 @@ def test_playback_interpolates_the_chunk_and_replans_after_n_execute_frames() ->
     torch.manual_seed(0)
     policy = FlowPolicy(PolicyConfig(state_dim=17, action_dim=12, horizon=30, hidden=32, depth=2, n_execute=10,
                                      relative_actions=True))
-    chunker = ChunkPolicy(policy, fps=30, control_hz=50, zero_noise=True)
+    chunker = ChunkPolicy(policy, fps=30, control_hz=50, noise_scale=0.0)
     first = chunker.act(obs)
     chunk = policy.sample(torch.from_numpy(policy_input(obs, True))[None], noise=torch.zeros(1, 30, 12))[0].numpy()
     np.testing.assert_allclose(first, chunk[0], atol=1e-6)
@@ -62,3 +63,23 @@ def test_evaluation_uses_the_same_placements_for_every_policy() -> None:
         res = evaluate(sim, Recorder(), 3, ood=False, seed=5, time_limit_s=0.1)  # type: ignore[arg-type]
         assert res.successes == 0 and res.n == 3
     assert seen[0] == seen[1] and len(set(seen[0])) == 3
+
+
+def test_the_noise_scale_scales_the_initial_noise() -> None:
+    torch.manual_seed(0)
+    policy = FlowPolicy(PolicyConfig(state_dim=17, action_dim=12, horizon=30, hidden=32, depth=2,
+                                     relative_actions=True)).eval()
+    s = torch.randn(64, 17)
+    eps = torch.randn(64, 30, 12)
+    torch.testing.assert_close(policy.sample(s, noise=eps, noise_scale=0.5), policy.sample(s, noise=0.5 * eps))
+    mode = policy.sample(s, noise_scale=0.0)  # no noise given: the deterministic mode, a_0 = 0
+    torch.testing.assert_close(mode, policy.sample(s, noise=torch.zeros(64, 30, 12)))
+    torch.testing.assert_close(policy.sample(s, noise=eps, noise_scale=0.0), mode)
+    spread = [float((policy.sample(s, noise=eps, noise_scale=k) - mode).std()) for k in (0.25, 1.0)]
+    assert 0 < spread[0] < spread[1]
+    chunker = ChunkPolicy(policy, fps=30, control_hz=50, noise_scale=0.0)
+    obs = BimanualSim(load_recipe("sim_bimanual")).reset(scene.Placement(0.2, 0.25, 0.1))
+    state = torch.from_numpy(policy_input(obs, True))[None]
+    np.testing.assert_allclose(chunker.act(obs), policy.sample(state, noise_scale=0.0)[0, 0].numpy(), atol=1e-6)
+    with pytest.raises(ValueError, match="noise_scale"):
+        ChunkPolicy(policy, fps=30, control_hz=50, noise_scale=-1.0)

@@ -47,7 +47,7 @@ def test_tuple_frames_are_the_datasets_video_frames(camera_run: Path) -> None:
 def test_camera_policy_trains_and_runs_in_the_loop(camera_run: Path) -> None:
     config = json.loads((camera_run / "round-001" / "checkpoint" / "config.json").read_text())
     assert config["policy"]["camera"] == "top" and config["policy"]["image_size"] == [24, 32]
-    assert [e["n"] for e in json.loads((camera_run / "round-001" / "eval.json").read_text())] == [1, 1]
+    assert [e["n"] for e in json.loads((camera_run / "round-001" / "eval.json").read_text())] == [1, 1, 1, 1]
 
 
 def test_a_camera_policy_needs_frames() -> None:
