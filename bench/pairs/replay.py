@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from flowpro_data.pairs.build import pairs_path
+from flowpro_data.dataset import pairs_path
 from flowpro_data.sim.replay import TIE_S, StateReplay, replay_pairs
 
 

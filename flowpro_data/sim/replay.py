@@ -14,16 +14,15 @@ genuine failures and are reported apart (``StateReplay.solved_at_m``).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
+from flowpro_data.dataset import read_frame_table, read_info, read_parquet
 from flowpro_data.errors import DatasetError
-from flowpro_data.keys import OBS_ENV_STATE, OBS_STATE
+from flowpro_data.keys import FRAME_INDEX, OBS_ENV_STATE, OBS_STATE
 from flowpro_data.sim import scene
 from flowpro_data.sim.physics import BimanualSim
 from flowpro_data.sim.policy import ScriptedAgent
@@ -123,19 +122,13 @@ class StateReplay:
 
 def _frames(root: Path) -> tuple[int, dict[tuple[int, int], int], np.ndarray, np.ndarray]:
     """fps, (episode, frame) -> row, joint states (N, 12) and environment states (N, 5) of a simulator dataset."""
-    info = json.loads((root / "meta" / "info.json").read_text())
-    if OBS_ENV_STATE not in info["features"]:
+    if OBS_ENV_STATE not in read_info(root)["features"]:
         raise DatasetError(f"{root} has no {OBS_ENV_STATE} (the cube pose): the replay needs a simulator dataset "
                            "recorded with the cube pose topic")
-    files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
-    cols = ["episode_index", "frame_index", OBS_STATE, OBS_ENV_STATE]
-    tables = [pq.read_table(f, columns=cols) for f in files]
-    ep = np.concatenate([t["episode_index"].to_numpy() for t in tables])
-    fr = np.concatenate([t["frame_index"].to_numpy() for t in tables])
-    state = np.concatenate([np.stack(t[OBS_STATE].to_numpy(zero_copy_only=False)) for t in tables]).astype(np.float64)
-    env = np.concatenate([np.stack(t[OBS_ENV_STATE].to_numpy(zero_copy_only=False)) for t in tables])
-    index = {(int(e), int(f)): i for i, (e, f) in enumerate(zip(ep.tolist(), fr.tolist(), strict=True))}
-    return int(info["fps"]), index, state, env.astype(np.float64)
+    ft = read_frame_table(root, [OBS_STATE, OBS_ENV_STATE])
+    ep, fr = ft.episode_index.tolist(), ft.table[FRAME_INDEX].to_numpy().tolist()
+    index = {(int(e), int(f)): i for i, (e, f) in enumerate(zip(ep, fr, strict=True))}
+    return int(ft.info["fps"]), index, ft.matrix(OBS_STATE, np.float64), ft.matrix(OBS_ENV_STATE, np.float64)
 
 
 def replay_pairs(dataset: Path, pairs: Path, *, n_frames: int, max_states: int | None = None, seed: int = 0,
@@ -146,7 +139,7 @@ def replay_pairs(dataset: Path, pairs: Path, *, n_frames: int, max_states: int |
     ``use_valid=False`` or for a table without valid lengths)."""
     sim = sim or BimanualSim()
     fps, index, state, env = _frames(dataset)
-    table = pq.read_table(pairs)
+    table = read_parquet(pairs)
     names = table.schema.names
     rows = table.filter(table["kind"].to_numpy(zero_copy_only=False) == "preference")
     order = np.arange(rows.num_rows)

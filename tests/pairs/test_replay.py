@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from flowpro_data.dataset import pairs_path
 from flowpro_data.ingest.run import IngestConfig, run_ingest
-from flowpro_data.pairs.build import BuildConfig, build_pairs, pairs_path
+from flowpro_data.pairs.build import BuildConfig, build_pairs
 from flowpro_data.recipe import load_recipe
 from flowpro_data.sim import scene
 from flowpro_data.sim.physics import BimanualSim
