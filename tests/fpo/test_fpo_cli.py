@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from flowpro_data.fpo.cli import build_parser, main
+from flowpro_data.fpo.gridworld import GOAL_REWARD
 from flowpro_data.train.checkpoint import load_checkpoint
 
 TINY = ["--total-steps", "512", "--num-envs", "2", "--rollout-steps", "128", "--n-samples", "4", "--epochs", "1",
@@ -27,7 +28,13 @@ def test_tiny_gridworld_run_writes_metrics_checkpoints_and_plot(tmp_path: Path) 
     assert [r["env_steps"] for r in train] == [256, 512]
     assert [r["env_steps"] for r in evals] == [0, 256, 512]  # before training, then after each iteration
     assert all(r["ratio_dev_first"] == 0.0 and r["algo"] == "fpo" for r in train)
-    assert all(r["eval_episodes"] == 4 and 0.0 <= r["eval_success_rate"] <= 1.0 for r in evals)
+    for r in evals:
+        # A GridWorld episode succeeds exactly when it reaches a goal row, its only reward (+20): the rate is a
+        # count of the 4 episodes, and the mean return is GOAL_REWARD times it.
+        assert r["eval_episodes"] == 4
+        assert r["eval_success_rate"] * 4 == round(r["eval_success_rate"] * 4)
+        assert r["eval_return"] == pytest.approx(GOAL_REWARD * r["eval_success_rate"], abs=1e-9)
+    assert any(r["eval_success_rate"] > 0 for r in evals)  # so the return check above is not 0 == 0
     assert (out / "checkpoints" / "step-000000256" / "policy" / "model.safetensors").exists()
     policy, meta = load_checkpoint(out / "final" / "policy")  # a flowpro checkpoint, like flowpro-train's
     assert (policy.cfg.horizon, policy.cfg.action_dim, policy.cfg.state_dim) == (1, 2, 2)

@@ -13,6 +13,7 @@ from flowpro_data.pairs.interpolate import (
     c1_control_points,
     cubic_bezier,
     cubic_bezier_derivative,
+    ee_velocity,
     preferred_chunk,
     slerp,
 )
@@ -116,8 +117,19 @@ def test_bridge_is_continuous_with_tau_w_at_J(m: int, m_prime: int, H: int) -> N
         after = chunk.p_world_ee[n_b:]
         expected = p_w[np.minimum(np.arange(j + 1, j + 1 + len(after)), 39)]
         np.testing.assert_allclose(after, expected, atol=1e-12)  # then follows tau_w, holding its end
+    # No jump anywhere, by a bound from the data's own speeds. On the Bezier bridge (duration T = n_b / fps,
+    # chord D = |p_J - p_M|, end velocities v_M and v_J): |B'(s)| / T <= |v_M| + |v_J| + 1.5 D / T, so one
+    # frame moves at most (|v_M| + |v_J|) / fps + 1.5 D / n_b; after J, at most tau_w's largest step.
+    fps = 30
     steps = np.linalg.norm(np.diff(chunk.p_world_ee[:, 0], axis=0), axis=-1)
-    assert steps.max() < 0.06  # no jump anywhere along the chunk
+    v_M = np.linalg.norm(ee_velocity(p_l[:, 0], m, fps))
+    v_J = np.linalg.norm(ee_velocity(p_w[:, 0], j, fps))
+    D = np.linalg.norm(p_w[j, 0] - p_l[m, 0])
+    bridge_bound = (v_M + v_J) / fps + 1.5 * D / n_b
+    tau_w_step = np.linalg.norm(np.diff(p_w[:, 0], axis=0), axis=-1).max()
+    in_bridge = min(n_b, H) - 1  # steps[:in_bridge] join two bridge points; the rest follow tau_w
+    assert steps[:in_bridge].max(initial=0.0) <= bridge_bound + 1e-12
+    assert steps[in_bridge:].max(initial=0.0) <= tau_w_step + 1e-12
 
 
 def test_bridge_no_faster_than_the_correction() -> None:

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from flowpro_data.errors import FlowproError
-from flowpro_data.pairs.mixing import MixSchedule
+from flowpro_data.pairs.mixing import BatchMixSampler, MixSchedule
 from flowpro_data.train.objective import LossWeights
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 from flowpro_data.train.trainer import TrainConfig, TrainingDivergedError, TupleSet, lr_at, train_round
@@ -82,14 +82,32 @@ def test_schedule_warms_up_then_decays_to_the_final_lr() -> None:
 
 
 def test_divergence_stops_with_a_clear_message_and_keeps_good_weights() -> None:
+    # One tuple holds a NaN; it is first drawn at a step past the snapshot of step 50. The policy must come
+    # back with exactly the weights of step 50: those of a clean run stopped after that step (the lr is
+    # constant, so the shorter run's schedule is the same).
+    cfg = TrainConfig(method="sft", steps=100, batch_size=2, lr=1e-3, lr_final=1e-3, warmup_steps=0)
+    schedule = MixSchedule(first_round={"sft": 1.0})
+    first_step: dict[int, int] = {}
+    # train_round draws round 0 with the first round's fractions (round 1 of the sampler)
+    for step, batch in enumerate(BatchMixSampler({"sft": 128}, 2, 1, cfg.steps, schedule=schedule, seed=cfg.seed)):
+        for i in batch:
+            first_step.setdefault(i, step)
+    poisoned = next(i for i, step in first_step.items() if 50 < step < 100)
+    clean = toy_tuples(128, 4, True)
+    bad = copy.deepcopy(clean)
+    bad.chosen[poisoned, 0, 0] = float("nan")
     torch.manual_seed(0)
     policy = FlowPolicy(CFG)
-    bad = toy_tuples(64, 4, True)
-    bad.chosen[0, 0, 0] = float("nan")
-    with pytest.raises(TrainingDivergedError, match="became nan"):
-        train_round(policy, None, {"sft": bad}, 0, TrainConfig(method="sft", steps=50, batch_size=64),
-                    schedule=MixSchedule(first_round={"sft": 1.0}))
-    assert all(torch.isfinite(p).all() for p in policy.parameters())
+    reference_run = copy.deepcopy(policy)
+    with pytest.raises(TrainingDivergedError) as err:
+        train_round(policy, None, {"sft": bad}, 0, cfg, schedule=schedule)
+    assert str(err.value) == (f"round 0, sft: the loss or gradient became nan / nan at step {first_step[poisoned]}; "
+                              "the policy keeps the weights of step 50 (the last good ones)")
+    train_round(reference_run, None, {"sft": clean}, 0, TrainConfig(**{**cfg.__dict__, "steps": 51}),
+                schedule=schedule)
+    for (name, kept), (_, good) in zip(policy.state_dict().items(), reference_run.state_dict().items(), strict=True):
+        assert torch.equal(kept, good), name
+    assert not torch.equal(flat_params(policy), flat_params(FlowPolicy(CFG)))  # not simply a fresh policy
 
 
 def test_interrupted_training_resumes_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

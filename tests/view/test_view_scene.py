@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from itertools import pairwise
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -76,11 +77,47 @@ def test_pair_scene_without_intervention_has_no_alignment() -> None:
                                                                                    "M_frame")}
 
 
+def _views(node: Any) -> list[tuple[str, str, str]]:
+    """(kind, origin, name) of every view under a blueprint container, depth first, in layout order."""
+    if hasattr(node, "origin"):
+        return [(node.class_identifier, str(node.origin), node.name)]
+    return [v for child in node.contents for v in _views(child)]
+
+
 @pytest.mark.parametrize("pair", [True, False])
 @pytest.mark.parametrize("cameras", [(), ("top", "left_wrist")])
-def test_blueprint_builds(pair: bool, cameras: tuple[str, ...]) -> None:
+def test_blueprint_lays_out_the_views_of_the_mode(pair: bool, cameras: tuple[str, ...]) -> None:
     bp = make_blueprint(cameras, pair=pair, chunk_frames=(10, 39) if pair else None)
-    assert bp is not None
+    expected = [("3D", "/world", "end effectors (world frame)"), ("TextDocument", "/info", "selection")]
+    expected += [("2D", f"/cameras/{c}", c) for c in cameras]
+    if pair:
+        expected += [("2D", f"/state_M/{c}", f"{c} at M") for c in cameras]
+    expected.append(("TimeSeries", "/series/joints", "joint positions (rad)"))
+    if pair:
+        expected.append(("TimeSeries", "/series/align_distance", "align distance over tau_l"))
+    expected.append(("TimeSeries", "/series/phase", "intervention.phase"))
+    assert _views(bp.root_container) == expected
+    left, right = bp.root_container.contents
+    assert [v[1] for v in _views(left)] == ["/world", "/info"]  # the world view above the selection text
+    assert len(right.contents) == len(right.row_shares)  # one share per row
+    assert bp.time_panel.timeline == "frame"
+    selection = bp.time_panel.time_selection
+    if pair:
+        assert (selection.min.value, selection.max.value) == (10, 39)  # the chosen chunk's frames
+    else:
+        assert selection is None
+
+
+def test_every_view_shows_entities_the_scenes_log() -> None:
+    # The blueprint's origins are prefixes of what pair_scene and episode_scene write, so no view is empty.
+    T = 5
+    scene = sc.Scene(fps=30)
+    ep = sc.EpisodeData(3, np.arange(T), np.zeros((T, 6)), np.array([0, 1, 1, 2, 2]))
+    sc.episode_scene(scene, ep, _poses(T), _arms(), [("top", np.arange(T), [b"x"] * T)])
+    paths = scene.paths()
+    for kind, origin, _ in _views(make_blueprint(("top",), pair=False).root_container):
+        if kind != "TextDocument":  # /info is the pair's panel, written by the pair view
+            assert any(p == origin or p.startswith(origin + "/") for p in paths), origin
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
