@@ -129,7 +129,7 @@ def test_bridge_is_continuous_with_tau_w_at_J(m: int, m_prime: int, H: int) -> N
     D = np.linalg.norm(p_w[j, 0] - p_l[m, 0])
     bridge_bound = (v_M + v_J) / fps + 1.5 * D / n_b
     tau_w_step = np.linalg.norm(np.diff(p_w[:, 0], axis=0), axis=-1).max()
-    in_bridge = min(n_b, H) - 1  # steps[:in_bridge] join two bridge points; the rest follow tau_w
+    in_bridge = min(n_b, H - 1)  # steps 0 .. n_b are the bridge (s = k / n_b): steps[:n_b] join two of them
     assert steps[:in_bridge].max(initial=0.0) <= bridge_bound + 1e-12
     assert steps[in_bridge:].max(initial=0.0) <= tau_w_step + 1e-12
 
