@@ -64,7 +64,7 @@ def _sft_loss(policy: FlowPolicy, sft: TupleSet) -> float:
 def test_camera_policy_trains_and_runs_in_the_loop(camera_run: Path) -> None:
     config = json.loads((camera_run / "round-001" / "checkpoint" / "config.json").read_text())
     assert config["policy"]["camera"] == "top" and config["policy"]["image_size"] == [24, 32]
-    assert [e["n"] for e in json.loads((camera_run / "round-001" / "eval.json").read_text())] == [1, 1]
+    assert [e["n"] for e in json.loads((camera_run / "round-001" / "eval.json").read_text())] == [1, 1, 1, 1]
     # Round 0 started from new_policy's seeded weights on these tuples; its checkpoint has other weights, the
     # image encoder's included, and a lower SFT loss on the same tuples and draws.
     cfg = _camera_config(camera_run)
