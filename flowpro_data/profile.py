@@ -38,6 +38,8 @@ SCHEMA_COMPRESSED_IMAGE: Final = "sensor_msgs/msg/CompressedImage"
 SCHEMA_JSON_JOINT_STATE: Final = "sensor_msgs/msg/JointState"
 SCHEMA_JSON_COMPRESSED_IMAGE: Final = "foxglove.CompressedImage"
 SCHEMA_EVENT: Final = "flowpro.Event"
+SCHEMA_STRING: Final = "std_msgs/msg/String"
+"""The events topic's type in ROS bags (and ROS 2 CDR channels): its ``data`` is the JSON event."""
 
 _HEADER_DEFS: Final = """
 ================================================================================

@@ -17,7 +17,8 @@ v3.0 dataset. Every contiguous control segment becomes one episode; frames carry
 (0 autonomous, 1 rolled-back policy segment, 2 operator correction) and intervention.index, and
 meta/interventions.parquet lists every intervention. The rewind and scene reset are not written.
 
-Inputs may be .mcap files, directories of them, or ROS 2 bag directories (metadata.yaml + .mcap).
+Inputs may be .mcap files, ROS 1 .bag files, ROS 2 bags (a directory with metadata.yaml and .mcap or
+.db3 files, or a lone .db3), or directories of them. Cameras may be JPEG/PNG or raw 8-bit images.
 Without --recipe, joint names come from the JointState messages on /joint_states and /action,
 cameras from /camera/NAME/compressed, and the frame rate is 30 fps.
 
@@ -45,7 +46,7 @@ examples:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="flowpro-ingest", description=DESCRIPTION, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("inputs", nargs="*", metavar="LOG_OR_DIR", help=".mcap files, directories, or ROS 2 bags")
+    p.add_argument("inputs", nargs="*", metavar="LOG_OR_DIR", help=".mcap, .bag or .db3 files, ROS 2 bags, or directories")
     p.add_argument("--out", required=True, type=Path, metavar="DATASET", help="dataset directory to write")
     p.add_argument("--recipe", metavar="R", help="recipe name (e.g. sim_bimanual) or path to a .toml file")
     p.add_argument("--task", help="task string for logs without episode_start events")

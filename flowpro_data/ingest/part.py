@@ -20,7 +20,6 @@ import numpy as np
 
 from flowpro_data.console import get_logger
 from flowpro_data.errors import FlowproError, LogError
-from flowpro_data.ingest.reader import Decoders, LogReader
 from flowpro_data.ingest.resample import (
     contiguous_runs,
     grid_times_ns,
@@ -35,8 +34,8 @@ from flowpro_data.ingest.segments import (
     SessionEpisode,
     plan_episodes,
 )
-from flowpro_data.ingest.source import LogSource
-from flowpro_data.ingest.streams import IMAGE_SCHEMAS, LogStreams, collect_streams, image_bytes
+from flowpro_data.ingest.source import LogMessages, LogSource, open_log
+from flowpro_data.ingest.streams import IMAGE_SCHEMAS, LogStreams, collect_streams, frame_payload
 from flowpro_data.ingest.video import CameraEncoder, CameraJob
 from flowpro_data.recipe import Recipe, VideoSettings
 
@@ -74,7 +73,7 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
     t0 = time.perf_counter()
     part_dir.mkdir(parents=True, exist_ok=True)
     recipe = opts.recipe
-    reader = LogReader(source)
+    reader = open_log(source)
     streams = collect_streams(reader, recipe)
     warnings = list(streams.warnings)
     task = _default_task(opts, streams)
@@ -210,7 +209,7 @@ def _frames(pieces: list[_Piece], ep: SessionEpisode, iid: int, phase: int, last
     return [pi, int(idx[0]), int(idx[-1])]
 
 
-def _encode_videos(reader: LogReader, streams: LogStreams, pieces: list[_Piece], part_dir: Path,
+def _encode_videos(reader: LogMessages, streams: LogStreams, pieces: list[_Piece], part_dir: Path,
                    opts: IngestOptions, warnings: list[str]) -> list[dict[str, Any]]:
     """Pass 2: stream the camera messages again, decode the needed frames and encode each camera's mp4."""
     if not streams.cameras:
@@ -228,7 +227,7 @@ def _encode_videos(reader: LogReader, streams: LogStreams, pieces: list[_Piece],
         topic_to_cam[cam.topic] = cam.name
     for enc in encoders.values():
         enc.start()
-    decoders = Decoders(reader.source.name)
+    decoders = reader.make_decoders()
     seen = dict.fromkeys(topic_to_cam, 0)
     try:
         for info, msg in reader.messages():
@@ -239,7 +238,8 @@ def _encode_videos(reader: LogReader, streams: LogStreams, pieces: list[_Piece],
             seen[info.topic] = ordinal + 1
             enc = encoders[name]
             if enc.wants(ordinal):
-                data, _ = image_bytes(decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data))
+                data = frame_payload(decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data), info.topic,
+                                     reader.source.name)
                 enc.put(ordinal, data)
     finally:
         for enc in encoders.values():

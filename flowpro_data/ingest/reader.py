@@ -146,6 +146,10 @@ class LogReader:
         """The topics seen so far (after a full pass: all topics of the log)."""
         return sorted({c.topic for c in self.channels.values()})
 
+    def make_decoders(self) -> Decoders:
+        """Message decoders for this log's channels (ROS bag readers offer the same method)."""
+        return Decoders(self.source.name)
+
 
 class Decoders:
     """Message decoders per channel: ROS 2 CDR through mcap-ros2-support, JSON through json.loads."""

@@ -1,22 +1,70 @@
-"""Find the logs to ingest: MCAP files, directories of them, and ROS 2 bag directories."""
+"""Find the logs to ingest and open them: MCAP files, ROS 1 bags, ROS 2 bags (MCAP or sqlite3 storage).
+
+One table (``FORMATS``) drives discovery, the dispatch to a reader and the messages for what cannot be
+read: MCAP through the ``mcap`` package (:mod:`flowpro_data.ingest.reader`, which recovers damaged
+files), ROS 1 ``.bag`` files and ROS 2 sqlite3 (``.db3``) bags through ``rosbags``
+(:mod:`flowpro_data.ingest.rosbag_reader`). A file's format is told by its first bytes, not its name.
+"""
 
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Protocol
 
 import yaml
 
-from flowpro_data.errors import UsageError
+from flowpro_data.errors import NotMcapError, UsageError
+
+FORMAT_MCAP = "mcap"
+FORMAT_ROS1 = "ros1"
+FORMAT_ROS2_SQLITE3 = "ros2-sqlite3"
+FORMAT_ROS2_ROSBAGS = "ros2-rosbags"
+"""A ROS 2 bag that only rosbags reads as a whole (file-compressed MCAP storage)."""
+
+
+@dataclass(frozen=True)
+class LogFormat:
+    """One readable log format: how its files start and end, and what it is called in messages."""
+
+    name: str
+    description: str
+    magic: bytes | None
+    suffix: str | None
+
+
+FORMATS: tuple[LogFormat, ...] = (
+    LogFormat(FORMAT_MCAP, "MCAP", b"\x89MCAP0\r\n", ".mcap"),
+    LogFormat(FORMAT_ROS1, "ROS 1 bag (format 2.0)", b"#ROSBAG V2.0", ".bag"),
+    LogFormat(FORMAT_ROS2_SQLITE3, "ROS 2 bag, sqlite3 storage", b"SQLite format 3\x00", ".db3"),
+    LogFormat(FORMAT_ROS2_ROSBAGS, "ROS 2 bag, compressed storage", None, None),
+)
+LOG_SUFFIXES = tuple(f.suffix for f in FORMATS if f.suffix)
+
+UNREADABLE: tuple[tuple[bytes, str], ...] = (
+    (b"#ROSBAG V1.", "a ROS 1 bag in the old format 1.x: migrate it to 2.0 with `rosbag fix IN.bag OUT.bag`"),
+    (b"#ROSBAG", "a ROS 1 bag of an unknown format version: check it with `rosbag info`"),
+    (b"\x28\xb5\x2f\xfd", "a zstd-compressed file (a ROS 2 bag with file compression?): ingest the bag directory, "
+                          "or decompress it with `zstd -d`"),
+    (b"\x04\x22\x4d\x18", "an lz4-compressed file: decompress it with `lz4 -d`"),
+    (b"PK\x03\x04", "a zip archive: unpack it and ingest the logs inside"),
+    (b"\x1f\x8b", "a gzip-compressed file: decompress it with `gunzip`"),
+)
+"""Files recognised by their first bytes that are not logs read as such, each with a way forward."""
 
 
 @dataclass(frozen=True)
 class LogSource:
-    """One recording session: a single .mcap file, or the ordered files of one ROS 2 bag directory."""
+    """One recording session: a log file, or the ordered storage files of one ROS 2 bag directory.
+
+    ``name`` is the path given or found (a bag's directory); ``format`` one of ``FORMATS``' names.
+    """
 
     name: str
     files: tuple[Path, ...]
+    format: str = FORMAT_MCAP
 
     def sha256(self) -> str:
         """Content hash over all files in order (the identity used to skip re-ingesting a log)."""
@@ -28,39 +76,115 @@ class LogSource:
         return digest.hexdigest()
 
 
-def _bag_files(bag_dir: Path) -> tuple[Path, ...]:
-    """The MCAP files of a ROS 2 bag directory, in the order metadata.yaml lists them."""
-    meta_path = bag_dir / "metadata.yaml"
+def sniff_format(path: Path) -> str:
+    """The format of a log file from its first bytes; NotMcapError naming what it is and a way forward."""
+    with open(path, "rb") as f:
+        head = f.read(16)
+    if not head:
+        raise NotMcapError("the file is empty (0 bytes), not an MCAP log", path=str(path))
+    for fmt in FORMATS:
+        if fmt.magic is not None and head.startswith(fmt.magic):
+            return fmt.name
+    for magic, what in UNREADABLE:
+        if head.startswith(magic):
+            raise NotMcapError(f"cannot read this file: it is {what}", path=str(path))
+    readable = ", ".join(f"{f.description} ({f.suffix})" for f in FORMATS if f.suffix)
+    raise NotMcapError(f"not an MCAP file: it starts with {head[:8]!r}, expected the MCAP magic {FORMATS[0].magic!r} "
+                       f"or another log format that flowpro-ingest reads: {readable}", path=str(path))
+
+
+class MessageDecoders(Protocol):
+    """Decoders of one log's channels: ``for_channel(info, expected_types)`` -> bytes -> message."""
+
+    def for_channel(self, info: Any, expected: tuple[str, ...]) -> Callable[[bytes], Any]: ...
+
+
+class LogMessages(Protocol):
+    """What every reader offers the ingest (LogReader for MCAP, RosbagReader for ROS bags)."""
+
+    source: LogSource
+    metadata: dict[str, dict[str, str]]
+    problems: Any
+
+    def messages(self) -> Iterator[tuple[Any, Any]]: ...
+
+    def topics(self) -> list[str]: ...
+
+    def make_decoders(self) -> MessageDecoders: ...
+
+
+def open_log(source: LogSource) -> LogMessages:
+    """A reader for ``source``: LogReader for MCAP, RosbagReader for ROS bags (both offer channels,
+    metadata, problems, messages(), topics() and make_decoders()). Heavy imports happen here."""
+    if source.format == FORMAT_MCAP:
+        from flowpro_data.ingest.reader import LogReader
+
+        for path in source.files:
+            found = sniff_format(path)  # an empty or foreign file: a message naming what it is
+            if found != FORMAT_MCAP:
+                return open_log(LogSource(source.name, source.files, found))
+        return LogReader(source)
+    from flowpro_data.ingest.rosbag_reader import RosbagReader
+
+    return RosbagReader(source)
+
+
+def _bag_source(bag_dir: Path) -> LogSource | None:
+    """A ROS 2 bag directory as a source, in the order metadata.yaml lists its files; None if empty."""
     try:
-        meta = yaml.safe_load(meta_path.read_text()) or {}
-        listed = meta.get("rosbag2_bagfile_information", {}).get("relative_file_paths") or []
-    except (OSError, yaml.YAMLError):
-        listed = []
-    files = [bag_dir / p for p in listed if (bag_dir / p).suffix == ".mcap" and (bag_dir / p).exists()]
-    return tuple(files) if files else tuple(sorted(bag_dir.glob("*.mcap")))
+        meta = yaml.safe_load((bag_dir / "metadata.yaml").read_text()) or {}
+        info = meta.get("rosbag2_bagfile_information", {}) or {}
+    except (OSError, yaml.YAMLError, AttributeError):
+        info = {}
+    listed = [bag_dir / Path(p).name for p in info.get("relative_file_paths") or []]
+    storage = str(info.get("storage_identifier") or "")
+    compressed = str(info.get("compression_mode") or "").lower() not in ("", "none")
+    existing = tuple(p for p in listed if p.exists())
+    if storage == "sqlite3" or any(p.suffix == ".db3" for p in existing):
+        files = existing or tuple(sorted(bag_dir.glob("*.db3")))
+        return LogSource(str(bag_dir), files, FORMAT_ROS2_SQLITE3) if files else None
+    if compressed and existing:
+        return LogSource(str(bag_dir), existing, FORMAT_ROS2_ROSBAGS)
+    files = tuple(p for p in existing if p.suffix == ".mcap") or tuple(sorted(bag_dir.glob("*.mcap")))
+    return LogSource(str(bag_dir), files, FORMAT_MCAP) if files else None
 
 
 def discover_logs(inputs: list[str | Path]) -> list[LogSource]:
-    """Expand CLI inputs into log sources, in a stable order; a missing path is a UsageError."""
+    """Expand CLI inputs into log sources, in a stable order; a missing path is a UsageError.
+
+    A file given by name is taken whatever its suffix (its first bytes tell the format; a file no reader
+    takes is rejected with a message then); in directories, files ending in .mcap, .bag or .db3 and ROS 2
+    bag directories (metadata.yaml) are found recursively.
+    """
     sources: list[LogSource] = []
     for raw in inputs:
         path = Path(raw)
         if not path.exists():
             raise UsageError(f"input {path} does not exist")
         if path.is_file():
-            sources.append(LogSource(str(path), (path,)))
+            sources.append(LogSource(str(path), (path,), _format_or_mcap(path)))
         elif (path / "metadata.yaml").exists():
-            files = _bag_files(path)
-            if not files:
-                raise UsageError(f"ROS 2 bag directory {path} holds no .mcap files")
-            sources.append(LogSource(str(path), files))
+            source = _bag_source(path)
+            if source is None:
+                raise UsageError(f"ROS 2 bag directory {path} holds no .mcap or .db3 files that its "
+                                 "metadata.yaml lists")
+            sources.append(source)
         else:
             bags = sorted(p.parent for p in path.rglob("metadata.yaml"))
-            for bag in bags:
-                sources.append(LogSource(str(bag), _bag_files(bag)))
-            in_bags = {f for s in sources for f in s.files}
-            loose = sorted(p for p in path.rglob("*.mcap") if p not in in_bags)
-            sources.extend(LogSource(str(p), (p,)) for p in loose)
-            if not bags and not loose:
-                raise UsageError(f"directory {path} holds no .mcap files or ROS 2 bags")
+            found = [s for s in map(_bag_source, bags) if s is not None]
+            sources.extend(found)
+            inside = {f.parent for s in found for f in s.files}
+            loose = sorted(p for p in path.rglob("*") if p.suffix in LOG_SUFFIXES and p.is_file()
+                           and p.parent not in inside and not any(b in p.parents for b in bags))
+            sources.extend(LogSource(str(p), (p,), _format_or_mcap(p)) for p in loose)
+            if not found and not loose:
+                raise UsageError(f"directory {path} holds no logs: no .mcap, .bag or .db3 files and no ROS 2 bags")
     return sources
+
+
+def _format_or_mcap(path: Path) -> str:
+    """The sniffed format; a file that is none (or unreadable) stays "mcap" so its reader names the problem."""
+    try:
+        return sniff_format(path)
+    except (NotMcapError, OSError):
+        return FORMAT_MCAP

@@ -8,6 +8,7 @@ counted (duplicate or non-monotonic timestamps), as are joint states holding NaN
 from __future__ import annotations
 
 import base64
+import json
 import struct
 from dataclasses import dataclass, field
 from typing import Any
@@ -16,12 +17,29 @@ import cv2
 import numpy as np
 
 from flowpro_data import profile
-from flowpro_data.errors import JointNameError, MissingTopicError
-from flowpro_data.ingest.reader import ChannelInfo, Decoders, LogReader
+from flowpro_data.errors import JointNameError, MissingTopicError, SchemaError
+from flowpro_data.ingest.reader import ChannelInfo
+from flowpro_data.ingest.source import LogMessages, MessageDecoders
 from flowpro_data.recipe import Recipe
 
 JOINT_STATE_SCHEMAS = (profile.SCHEMA_JOINT_STATE,)
-IMAGE_SCHEMAS = (profile.SCHEMA_COMPRESSED_IMAGE,)
+COMPRESSED_IMAGE_SCHEMAS = (profile.SCHEMA_COMPRESSED_IMAGE, profile.SCHEMA_JSON_COMPRESSED_IMAGE,
+                            "foxglove_msgs/msg/CompressedImage")
+RAW_IMAGE_SCHEMAS = ("sensor_msgs/msg/Image", "foxglove.RawImage", "foxglove_msgs/msg/RawImage")
+IMAGE_SCHEMAS = (*COMPRESSED_IMAGE_SCHEMAS, *RAW_IMAGE_SCHEMAS)
+"""What a camera topic may carry: compressed frames (JPEG/PNG) or raw pixels, as ROS 2 or foxglove types."""
+
+RAW_ENCODINGS: dict[str, tuple[int, int | None]] = {
+    "rgb8": (3, cv2.COLOR_RGB2BGR), "bgr8": (3, None), "rgba8": (4, cv2.COLOR_RGBA2BGR),
+    "bgra8": (4, cv2.COLOR_BGRA2BGR), "mono8": (1, cv2.COLOR_GRAY2BGR), "8UC3": (3, None),
+    "8UC1": (1, cv2.COLOR_GRAY2BGR),
+}
+"""Raw image encodings (sensor_msgs/image_encodings) that become video: channels, OpenCV code to BGR."""
+NOT_YET_ENCODINGS = {"16UC1": "depth in mm", "32FC1": "depth in m", "mono16": "16-bit grey", "16SC1": "depth",
+                     "rgb16": "16-bit colour", "bgr16": "16-bit colour", "rgba16": "16-bit colour",
+                     "bgra16": "16-bit colour"}
+"""Encodings recognised but not turned into video yet (lerobot videos are 8-bit colour)."""
+EVENT_SCHEMAS = (profile.SCHEMA_STRING,)
 
 
 @dataclass
@@ -126,7 +144,51 @@ def image_bytes(msg: Any) -> tuple[bytes, str]:
     fmt = str(_get(msg, "format") or "")
     if isinstance(data, str):
         data = base64.b64decode(data)
-    return bytes(data or b""), fmt
+    return (b"" if data is None else bytes(data)), fmt  # bytes, or the numpy array rosbags decodes
+
+
+def frame_payload(msg: Any, topic: str, path: str) -> bytes | np.ndarray:
+    """What the video encoder takes for a decoded camera message: compressed bytes, or a BGR array for a
+    raw image (None-free: a raw frame of the wrong size becomes an empty array, which counts as corrupt)."""
+    if _get(msg, "encoding") is None:
+        return image_bytes(msg)[0]
+    img = raw_image_bgr(msg, topic, path)
+    return img if img is not None else np.zeros((0, 0, 3), np.uint8)
+
+
+def raw_image_shape(msg: Any, topic: str, path: str) -> tuple[int, int] | None:
+    """(height, width) of a raw image message after checking its encoding and buffer size; None when its
+    buffer is too small for them (a corrupt frame). SchemaError for encodings not turned into video."""
+    encoding = str(_get(msg, "encoding") or "")
+    if encoding in NOT_YET_ENCODINGS:
+        raise SchemaError(f"raw image encoding {encoding!r} ({NOT_YET_ENCODINGS[encoding]}) is not supported yet; "
+                          f"leave the topic out of the recipe's [cameras] (8-bit encodings that work: "
+                          f"{', '.join(RAW_ENCODINGS)})", path=path, topic=topic)
+    if encoding not in RAW_ENCODINGS:
+        raise SchemaError(f"raw image encoding {encoding!r} is not supported; supported: "
+                          f"{', '.join(RAW_ENCODINGS)}", path=path, topic=topic)
+    channels = RAW_ENCODINGS[encoding][0]
+    h, w = int(_get(msg, "height") or 0), int(_get(msg, "width") or 0)
+    step = int(_get(msg, "step") or w * channels)
+    data = _get(msg, "data")
+    size = len(base64.b64decode(data)) if isinstance(data, str) else (0 if data is None else len(data))
+    if h <= 0 or w <= 0 or step < w * channels or size < step * h:
+        return None
+    return h, w
+
+
+def raw_image_bgr(msg: Any, topic: str, path: str) -> np.ndarray | None:
+    """A raw image message (sensor_msgs/Image or foxglove RawImage) as a BGR uint8 (H, W, 3) array; row
+    padding (step > width * channels) is dropped. None when the buffer is too small."""
+    if raw_image_shape(msg, topic, path) is None:
+        return None
+    channels, code = RAW_ENCODINGS[str(_get(msg, "encoding"))]
+    h, w = int(_get(msg, "height")), int(_get(msg, "width"))
+    step = int(_get(msg, "step") or w * channels)
+    data = _get(msg, "data")
+    buf = np.frombuffer(base64.b64decode(data) if isinstance(data, str) else bytes(data), dtype=np.uint8)
+    img = buf[:step * h].reshape(h, step)[:, :w * channels].reshape(h, w, channels)
+    return cv2.cvtColor(img, code) if code is not None else np.ascontiguousarray(img)
 
 
 def looks_like_image(data: bytes) -> bool:
@@ -136,8 +198,11 @@ def looks_like_image(data: bytes) -> bool:
     return data[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def decode_image_bgr(data: bytes) -> np.ndarray | None:
-    """Decode JPEG/PNG bytes to a BGR uint8 (H, W, 3) array, or None when corrupt."""
+def decode_image_bgr(data: bytes | np.ndarray) -> np.ndarray | None:
+    """Decode JPEG/PNG bytes to a BGR uint8 (H, W, 3) array, or None when corrupt; a raw frame already
+    converted by frame_payload passes through (None when it was empty)."""
+    if isinstance(data, np.ndarray) and data.ndim == 3:
+        return data if data.size else None
     arr = np.frombuffer(data, dtype=np.uint8)
     if arr.size == 0:
         return None
@@ -177,10 +242,19 @@ def camera_topics(recipe: Recipe, topics: list[str]) -> dict[str, str]:
     return dict(sorted(found.items()))
 
 
-def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
+def inferred_camera_name(topic: str) -> str | None:
+    """NAME for /camera/NAME/compressed or a raw /camera/NAME/image_raw topic (no recipe cameras), else None."""
+    name = profile.camera_name_from_topic(topic)
+    if name is None and topic.startswith(profile.CAMERA_TOPIC_PREFIX) and topic.endswith("/image_raw"):
+        name = topic[len(profile.CAMERA_TOPIC_PREFIX):-len("/image_raw")] or None
+        name = name if name and "/" not in name else None
+    return name
+
+
+def collect_streams(reader: LogMessages, recipe: Recipe) -> LogStreams:
     """Pass 1: read the whole log once and return its streams (see module docstring)."""
     path = reader.source.name
-    decoders = Decoders(path)
+    decoders = reader.make_decoders()
     counts: dict[str, TopicCounts] = {}
     joints: dict[str, _JointAcc] = {t: _JointAcc(t) for t in (*recipe.topics.state, *recipe.topics.action,
                                                              *recipe.topics.environment_state)}
@@ -189,6 +263,7 @@ def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
         if recipe.cameras is not None else None
     events: list[RawEvent] = []
     warnings: list[str] = []
+    skipped: set[str] = set()
     t_first, t_last = None, None
     for info, msg in reader.messages():
         topic = info.topic
@@ -201,16 +276,27 @@ def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
         elif topic == recipe.topics.events:
             c = counts.setdefault(topic, TopicCounts())
             c.received += 1
-            events.append(_event(info, msg))
+            events.append(_event(info, msg, decoders))
             c.kept += 1
-        else:
-            name = cam_by_topic.get(topic) if cam_by_topic is not None else profile.camera_name_from_topic(topic)
+        elif topic not in skipped:
+            name = cam_by_topic.get(topic) if cam_by_topic is not None else inferred_camera_name(topic)
             if name is None:
+                if info.schema_name in IMAGE_SCHEMAS:
+                    skipped.add(topic)
+                    warnings.append(f"file {path}, topic {topic}: carries images ({info.schema_name}) but is not "
+                                    "a camera of the recipe; name it in the recipe's [cameras] to ingest it")
                 continue
             c = counts.setdefault(topic, TopicCounts())
             c.received += 1
             acc = cams.setdefault(topic, _CamAcc(name, topic))
-            _add_camera_frame(acc, decoders, info, msg, c, path, warnings)
+            try:
+                _add_camera_frame(acc, decoders, info, msg, c, path, warnings)
+            except SchemaError as exc:
+                if cam_by_topic is not None:  # the recipe asked for this camera: the log cannot be ingested
+                    raise
+                skipped.add(topic)  # an inferred camera the ingest cannot use: say so and go on
+                del cams[topic]
+                warnings.append(f"{exc}; camera {name!r} skipped")
     warnings = reader.problems.warnings + warnings
     topics = reader.topics()
     _require_topics(recipe, topics, path, cams)
@@ -258,7 +344,7 @@ def _advance(last_t: int, t: int, c: TopicCounts) -> bool:
     return True
 
 
-def _add_joint_state(acc: _JointAcc, decoders: Decoders, info: ChannelInfo, msg: Any, c: TopicCounts,
+def _add_joint_state(acc: _JointAcc, decoders: MessageDecoders, info: ChannelInfo, msg: Any, c: TopicCounts,
                      path: str) -> None:
     decoded = decoders.for_channel(info, JOINT_STATE_SCHEMAS)(msg.data)
     names = _get(decoded, "name")
@@ -288,13 +374,16 @@ def _add_joint_state(acc: _JointAcc, decoders: Decoders, info: ChannelInfo, msg:
     c.kept += 1
 
 
-def _add_camera_frame(acc: _CamAcc, decoders: Decoders, info: ChannelInfo, msg: Any, c: TopicCounts,
+def _add_camera_frame(acc: _CamAcc, decoders: MessageDecoders, info: ChannelInfo, msg: Any, c: TopicCounts,
                       path: str, warnings: list[str]) -> None:
     ordinal = acc.n_seen
     acc.n_seen += 1
     t = -1
     payload: bytes | None = None
-    if info.message_encoding == "cdr" and info.schema_name in IMAGE_SCHEMAS:
+    if info.schema_name in RAW_IMAGE_SCHEMAS:
+        _add_raw_frame(acc, decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data), ordinal, msg, c, path)
+        return
+    if info.message_encoding == "cdr" and info.schema_name == profile.SCHEMA_COMPRESSED_IMAGE:
         t = cdr_image_stamp_ns(msg.data, msg.log_time)
     if t < 0 or acc.shape is None:
         decoded = decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data)
@@ -321,6 +410,22 @@ def _add_camera_frame(acc: _CamAcc, decoders: Decoders, info: ChannelInfo, msg: 
     c.kept += 1
 
 
+def _add_raw_frame(acc: _CamAcc, decoded: Any, ordinal: int, msg: Any, c: TopicCounts, path: str) -> None:
+    """Pass 1 for a raw image: check encoding and size (the pixels are converted in pass 2 only)."""
+    shape = raw_image_shape(decoded, acc.topic, path)
+    if shape is None or (acc.shape is not None and shape != acc.shape):
+        c.corrupt += 1
+        return
+    acc.shape = shape
+    t = sensor_time_ns(decoded, msg.log_time)
+    if not _advance(acc.last_t, t, c):
+        return
+    acc.last_t = t
+    acc.t.append(t)
+    acc.ordinal.append(ordinal)
+    c.kept += 1
+
+
 def _cdr_payload_looks_ok(data: bytes) -> bool:
     """SOI/EOI check on the uint8[] tail of a CDR CompressedImage without a full decode."""
     if data[:2] == b"\x00\x01":
@@ -332,12 +437,15 @@ def _cdr_payload_looks_ok(data: bytes) -> bool:
     return True
 
 
-def _event(info: ChannelInfo, msg: Any) -> RawEvent:
-    import json
-
+def _event(info: ChannelInfo, msg: Any, decoders: MessageDecoders) -> RawEvent:
+    """A JSON event: the payload of a JSON channel, or the text of a std_msgs/String (ROS bags, ROS 2 CDR)."""
     try:
-        payload = json.loads(msg.data)
-    except (ValueError, UnicodeDecodeError) as exc:
+        if info.message_encoding == "json":
+            text = msg.data
+        else:
+            text = _get(decoders.for_channel(info, EVENT_SCHEMAS)(msg.data), "data")
+        payload = json.loads(text)
+    except (ValueError, UnicodeDecodeError, TypeError) as exc:
         return RawEvent(msg.log_time, None, f"not valid JSON ({exc})")
     return RawEvent(msg.log_time, payload, profile.event_problem(payload))
 

@@ -1,0 +1,170 @@
+"""Copy an MCAP log message by message into a ROS 1 bag or a ROS 2 sqlite3 bag, written with rosbags' own
+writers (tests only): the bag then carries exactly the log's content, so its ingest must equal the MCAP's.
+
+Messages are decoded with the MCAP decoders and rebuilt as rosbags message objects of the same types;
+the events channel (JSON in flowpro-log/1) becomes std_msgs/String holding the same JSON text, as ROS
+stacks record it. Log times are kept.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from mcap.reader import make_reader
+from mcap.writer import Writer as McapWriter
+from mcap_ros2._dynamic import serialize_dynamic
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
+from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.store import Typestore
+
+from flowpro_data import profile
+
+STRING = "std_msgs/msg/String"
+
+
+def _header(ts: Typestore, stamp: Any, frame_id: str, ros1: bool) -> Any:
+    time = ts.types["builtin_interfaces/msg/Time"](sec=int(stamp.sec), nanosec=int(stamp.nanosec))
+    header_cls = ts.types["std_msgs/msg/Header"]
+    return header_cls(seq=0, stamp=time, frame_id=frame_id) if ros1 else header_cls(stamp=time, frame_id=frame_id)
+
+
+def rebuild(ts: Typestore, schema: str, msg: Any, ros1: bool) -> Any:
+    """A rosbags message object of type ``schema`` with the fields of the MCAP-decoded ``msg``."""
+    header = _header(ts, msg.header.stamp, msg.header.frame_id, ros1)
+    if schema == profile.SCHEMA_JOINT_STATE:
+        return ts.types[schema](header=header, name=list(msg.name),
+                                position=np.asarray(msg.position, dtype=np.float64),
+                                velocity=np.asarray(msg.velocity, dtype=np.float64),
+                                effort=np.asarray(msg.effort, dtype=np.float64))
+    if schema == profile.SCHEMA_COMPRESSED_IMAGE:
+        return ts.types[schema](header=header, format=msg.format, data=np.frombuffer(bytes(msg.data), np.uint8))
+    raise AssertionError(f"no copy rule for {schema}")
+
+
+Transform = Callable[[Typestore, str, str, Any, bool], tuple[str, str, Any] | None]
+"""(typestore, topic, schema, MCAP-decoded message, ros1) -> (topic, type, rosbags message) to write instead,
+or None to copy the message as it is."""
+
+
+def copy_mcap_to_bag(mcap_path: Path, out: Path, kind: str, *, custom_data: dict[str, str] | None = None,
+                     transform: Transform | None = None) -> Path:
+    """Write ``out`` (a .bag file for kind "ros1", a bag directory for "ros2-sqlite3") with the log's messages."""
+    ros1 = kind == "ros1"
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    factory = DecoderFactory()
+    decoders: dict[int, Any] = {}
+    writer: Any = Writer1(out) if ros1 else Writer2(out, version=9, storage_plugin=StoragePlugin.SQLITE3)
+    connections: dict[tuple[str, str], Any] = {}
+    with open(mcap_path, "rb") as f:
+        reader = make_reader(f)
+        with writer:
+            for key, value in (custom_data or {}).items():  # ROS 2 only: ROS 1 bags have no such field
+                writer.set_custom_data(key, value)
+            for schema, channel, message in reader.iter_messages(log_time_order=True):
+                if channel.message_encoding == "json":
+                    assert channel.topic == profile.TOPIC_EVENTS, channel.topic
+                    typename, obj = STRING, ts.types[STRING](data=message.data.decode())
+                else:
+                    if channel.id not in decoders:
+                        decoders[channel.id] = factory.decoder_for("cdr", schema)
+                    decoded = decoders[channel.id](message.data)
+                    built = transform(ts, channel.topic, schema.name, decoded, ros1) if transform else None
+                    topic, typename, obj = built or (channel.topic, schema.name,
+                                                     rebuild(ts, schema.name, decoded, ros1))
+                if channel.message_encoding == "json":
+                    topic = channel.topic
+                conn_key = (topic, typename)
+                if conn_key not in connections:
+                    connections[conn_key] = writer.add_connection(topic, typename, typestore=ts)
+                data = ts.serialize_ros1(obj, typename) if ros1 else ts.serialize_cdr(obj, typename)
+                writer.write(connections[conn_key], message.log_time, bytes(data))
+    return out
+
+
+RAW_FROM_BGR = {"rgb8": cv2.COLOR_BGR2RGB, "bgr8": None, "rgba8": cv2.COLOR_BGR2RGBA, "bgra8": cv2.COLOR_BGR2BGRA,
+                "mono8": cv2.COLOR_BGR2GRAY}
+
+
+def raw_pixels(img_bgr: np.ndarray, encoding: str) -> np.ndarray:
+    """The BGR image in a raw encoding's channel order, (H, W, C) uint8 (C = 1 for mono8)."""
+    code = RAW_FROM_BGR[encoding]
+    out = cv2.cvtColor(img_bgr, code) if code is not None else img_bgr
+    return out.reshape(*img_bgr.shape[:2], -1)
+
+
+def raw_images(encoding: str, pad: int = 0, depth_topic: str | None = None,
+               rename: Callable[[str], str] = lambda t: t.replace("/compressed", "/image_raw")) -> Transform:
+    """A transform that writes every JPEG frame as a raw sensor_msgs/Image in ``encoding`` (the JPEG's exact
+    decoded pixels), rows padded by ``pad`` bytes; with ``depth_topic`` the first camera's frames go there
+    as 16UC1 depth instead."""
+
+    def transform(ts: Typestore, topic: str, schema: str, msg: Any, ros1: bool) -> tuple[str, str, Any] | None:
+        if schema != profile.SCHEMA_COMPRESSED_IMAGE:
+            return None
+        img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+        h, w = img.shape[:2]
+        if depth_topic is not None and topic.startswith("/camera/top/"):
+            pixels = img[:, :, 0].astype(np.uint16).reshape(h, w, 1) * 10
+            enc, out_topic = "16UC1", depth_topic
+        else:
+            pixels, enc, out_topic = raw_pixels(img, encoding), encoding, rename(topic)
+        rows = pixels.reshape(h, -1).view(np.uint8)
+        rows = np.concatenate([rows, np.full((h, pad), 7, np.uint8)], axis=1)
+        header = _header(ts, msg.header.stamp, msg.header.frame_id, ros1)
+        image = ts.types["sensor_msgs/msg/Image"](header=header, height=h, width=w, encoding=enc, is_bigendian=0,
+                                                   step=rows.shape[1], data=rows.ravel())
+        return out_topic, "sensor_msgs/msg/Image", image
+
+    return transform
+
+
+IMAGE_MSGDEF = ("std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\n"
+                "uint32 step\nuint8[] data\n" + "=" * 80 + "\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\n"
+                "string frame_id\n" + "=" * 80 + "\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n")
+
+
+def copy_mcap_with_raw_images(mcap_path: Path, out: Path, encoding: str, pad: int = 0) -> Path:
+    """A copy of the MCAP log whose CompressedImage channels become raw sensor_msgs/msg/Image channels
+    (/camera/NAME/image_raw, ROS 2 CDR) with the JPEGs' decoded pixels; everything else is copied as is."""
+    encode = serialize_dynamic("sensor_msgs/msg/Image", IMAGE_MSGDEF)["sensor_msgs/msg/Image"]
+    factory = DecoderFactory()
+    with open(mcap_path, "rb") as f, open(out, "wb") as g:
+        reader = make_reader(f)
+        writer = McapWriter(g)
+        writer.start(profile=profile.PROFILE)
+        schemas: dict[str, int] = {}
+        channels: dict[str, int] = {}
+        decoders: dict[int, Any] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            raw = schema is not None and schema.name == profile.SCHEMA_COMPRESSED_IMAGE
+            name, fmt, text = (("sensor_msgs/msg/Image", "ros2msg", IMAGE_MSGDEF.encode()) if raw else
+                               (schema.name, schema.encoding, schema.data))
+            if name not in schemas:
+                schemas[name] = writer.register_schema(name, fmt, text)
+            topic = channel.topic.replace("/compressed", "/image_raw") if raw else channel.topic
+            if topic not in channels:
+                channels[topic] = writer.register_channel(topic, channel.message_encoding, schemas[name])
+            data = message.data
+            if raw:
+                if channel.id not in decoders:
+                    decoders[channel.id] = factory.decoder_for("cdr", schema)
+                msg = decoders[channel.id](message.data)
+                img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+                h, w = img.shape[:2]
+                rows = raw_pixels(img, encoding).reshape(h, -1)
+                rows = np.concatenate([rows, np.zeros((h, pad), np.uint8)], axis=1)
+                data = encode({"header": {"stamp": {"sec": msg.header.stamp.sec, "nanosec": msg.header.stamp.nanosec},
+                                          "frame_id": msg.header.frame_id},
+                               "height": h, "width": w, "encoding": encoding, "is_bigendian": 0,
+                               "step": rows.shape[1], "data": rows.tobytes()})
+            writer.add_message(channels[topic], log_time=message.log_time, publish_time=message.publish_time,
+                               data=data, sequence=message.sequence)
+        writer.finish()
+    return out
