@@ -1,5 +1,5 @@
 """Round-based fine-tuning in the simulator: SFT on demonstrations, then K rounds of roll out -> ingest ->
-build pairs -> train -> evaluate (the paper's protocol; RESEARCH.md, FlowPRO / RPRO).
+build pairs -> train -> evaluate (the protocol of FlowPRO, arXiv 2606.05468).
 
 Directory layout under ``out`` (every stage writes files and is skipped when its output exists, so an
 interrupted run resumes where it stopped; training itself resumes mid-round from its saved state)::
@@ -43,9 +43,9 @@ from flowpro_data.train.data import (
     round_buffers,
 )
 from flowpro_data.train.distributed import Dist
-from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS, LossWeights
+from flowpro_data.train.objective import LossWeights, method_problem, method_spec
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
-from flowpro_data.train.rollout import ChunkPolicy, EvalResult, evaluate
+from flowpro_data.train.rollout import ChunkPolicy, evaluate
 from flowpro_data.train.trainer import TrainConfig, TupleSet, train_round
 
 log = logging.getLogger(__name__)
@@ -71,6 +71,17 @@ class LoopConfig:
     """Policy rollouts per round, with the scripted operator intervening (the data budget per round)."""
     eval_episodes: int = 20
     """Evaluation episodes per split (in- and out-of-distribution) after every round."""
+    eval_noise_scales: tuple[float, ...] = (0.0, 1.0)
+    """Initial-noise scales the evaluation samples chunks with (``FlowPolicy.sample``): 0 is the flow's
+    deterministic mode (as FPO++ evaluates), 1 standard sampling (as the paper's robots act). Each scale is
+    evaluated on the same placements; the first is the headline (eval.json splits ``id`` and ``ood``), the
+    others are reported as ``id-noise<scale>`` and ``ood-noise<scale>``. Every entry names its
+    ``noise_scale``."""
+    rollout_noise_scale: float = 1.0
+    """Initial-noise scale of the training rollouts the operator watches. 1 (default): the policy samples
+    as the paper's robots do, so the operator corrects the failures of its whole spread (aiming off
+    because of a wide draw, not only the mode's systematic misses); 0 would show only the deterministic
+    mode's failures, the same ones on every visit of a state."""
     sft_steps: int = 4000
     round_steps: int = 1000
     batch_size: int = 64
@@ -82,7 +93,8 @@ class LoopConfig:
     """(t, eps) draws per tuple in the fine-tuning rounds (shared by chosen, rejected, policy, reference)."""
     sft_k_draws: int = 1
     """Draws per tuple in round 0: plain behaviour cloning needs no shared draws, so more steps for the cost."""
-    beta: float = 10.0
+    beta: float | None = None
+    """Implicit-reward scale; None: the method's default (``objective.METHOD_TABLE``)."""
     lambda_pro: float = 1.0
     lambda_sft: float = 1.0
     stride: int = 1
@@ -109,9 +121,7 @@ class LoopConfig:
     machine made a step 9x slower (measured: 53 ms vs 484 ms)."""
 
     def __post_init__(self) -> None:
-        problems = []
-        if self.method not in METHODS:
-            problems.append(f"method {self.method!r} (valid: {', '.join(METHODS)})")
+        problems = [p for p in (method_problem(self.method),) if p]
         if self.reference not in ("sft", "previous"):
             problems.append(f"reference {self.reference!r} (valid: sft, previous)")
         for name in ("rounds", "expert_episodes", "rollout_episodes", "sft_steps", "round_steps", "batch_size",
@@ -120,6 +130,11 @@ class LoopConfig:
                 problems.append(f"{name} must be >= {0 if name == 'rounds' else 1}, got {getattr(self, name)}")
         if self.eval_episodes < 0:
             problems.append(f"eval_episodes must be >= 0, got {self.eval_episodes}")
+        scales = (*self.eval_noise_scales, self.rollout_noise_scale)
+        if not self.eval_noise_scales or any(not x >= 0 for x in scales) or \
+                len(set(self.eval_noise_scales)) != len(self.eval_noise_scales):
+            problems.append(f"eval_noise_scales must be distinct values >= 0 (at least one) and rollout_noise_scale "
+                            f">= 0, got {self.eval_noise_scales} and {self.rollout_noise_scale}")
         if (self.init is None) != (self.sft_dataset is None):
             problems.append("init and sft_dataset go together (the SFT checkpoint and the data it was trained on)")
         if problems:
@@ -263,12 +278,13 @@ class SimLoop:
                     d / "logs", self.recipe, mode="rollout", episodes=cfg.rollout_episodes,
                     seed=cfg.seed * 10 + 2 + k, time_limit_s=cfg.time_limit_s, resolution=cfg.camera_resolution,
                     policy=lambda sim: ChunkPolicy.for_sim(policy, sim, self.recipe.fps, cfg.camera_resolution,
-                                                           seed=cfg.seed * 10 + k))
+                                                           seed=cfg.seed * 10 + k,
+                                                           noise_scale=cfg.rollout_noise_scale))
                 ingest(d / "logs", d / "dataset", self.recipe, cfg.workers)
             buffers = self.buffers(k, d / "dataset")
             rec.tuples = {b: len(v) for b, v in buffers.items()}
             reference = None
-            if cfg.method in PREFERENCE_METHODS:
+            if method_spec(cfg.method).needs_reference:
                 reference, _ = load_checkpoint(sft_ckpt if cfg.reference == "sft" else previous)
                 reference.requires_grad_(False).eval()
             self.echo(f"round {k}: {cfg.method} on {', '.join(f'{b} {n}' for b, n in rec.tuples.items())} tuples")
@@ -286,7 +302,7 @@ class SimLoop:
         earlier = [(round_dir(self.cfg.out, j) / "dataset", j) for j in range(1, k)
                    if pairs_path(round_dir(self.cfg.out, j) / "dataset", j).exists()]
         sft_root = self.sft_dataset()
-        dagger = self.cfg.method == "dagger"
+        corrections_only = method_spec(self.cfg.method).corrections_only
         if not pairs_path(dataset, k).exists():
             try:
                 build_pairs(BuildConfig(dataset=dataset, round=k, recipe=self.recipe, sft=sft_root,
@@ -295,11 +311,11 @@ class SimLoop:
                 if "no interventions" not in str(exc):
                     raise
                 self.echo(f"round {k}: the operator did not intervene; training on earlier rounds and SFT data")
-                out = round_buffers(None, k, earlier=earlier, corrections_only=dagger, vision=self.vision)
+                out = round_buffers(None, k, earlier=earlier, corrections_only=corrections_only, vision=self.vision)
                 out["sft"] = demonstration_tuples(read_policy_frames(sft_root), self.recipe.chunk_horizon,
                                                   self.cfg.stride, vision=self.vision)
                 return out
-        return round_buffers(dataset, k, earlier=earlier, corrections_only=dagger, vision=self.vision)
+        return round_buffers(dataset, k, earlier=earlier, corrections_only=corrections_only, vision=self.vision)
 
     # ------------------------------------------------------------------------------------------ eval
     def evaluate(self, k: int, ckpt: Path) -> list[dict[str, object]]:
@@ -309,15 +325,16 @@ class SimLoop:
         if self.cfg.eval_episodes == 0:
             return []
         policy, _ = load_checkpoint(ckpt)
-        results: list[EvalResult] = []
-        for ood in (False, True):
-            chunker = ChunkPolicy.for_sim(policy, self.sim, self.recipe.fps, self.cfg.camera_resolution,
-                                          seed=self.cfg.seed)
-            results.append(evaluate(self.sim, chunker, self.cfg.eval_episodes, ood=ood, seed=10_000 + self.cfg.seed,
-                                    time_limit_s=self.cfg.time_limit_s))
-        evals = [r.as_dict() for r in results]
+        evals: list[dict[str, object]] = []
+        for i, scale in enumerate(self.cfg.eval_noise_scales):
+            for ood in (False, True):
+                chunker = ChunkPolicy.for_sim(policy, self.sim, self.recipe.fps, self.cfg.camera_resolution,
+                                              seed=self.cfg.seed, noise_scale=scale)
+                res = evaluate(self.sim, chunker, self.cfg.eval_episodes, ood=ood, seed=10_000 + self.cfg.seed,
+                               time_limit_s=self.cfg.time_limit_s)
+                evals.append({**res.as_dict(), "split": res.split if i == 0 else f"{res.split}-noise{scale:g}"})
         path.write_text(json.dumps(evals, indent=1))
-        self.echo(f"round {k}: success " + ", ".join(f"{r.split} {r.successes}/{r.n}" for r in results))
+        self.echo(f"round {k}: success " + ", ".join(f"{e['split']} {e['successes']}/{e['n']}" for e in evals))
         return evals
 
     def run(self) -> list[RoundRecord]:
@@ -340,7 +357,7 @@ def offline_round(dataset: Path, round_k: int, init: Path, out: Path, tcfg: Trai
     ``--dataset D --pairs-round K --init CKPT`` mode. Returns the new checkpoint and the buffer sizes."""
     dist = dist or Dist()
     policy, meta = load_checkpoint(init)
-    corrections_only = tcfg.method == "dagger"
+    corrections_only = method_spec(tcfg.method).corrections_only
     sft_frames = read_policy_frames(sft) if sft is not None else None
     vision = CameraInput(policy.cfg.camera, policy.cfg.image_size) if policy.cfg.camera else None
     buffers = round_buffers(dataset, round_k, corrections_only=corrections_only, sft_frames=sft_frames,
@@ -350,7 +367,7 @@ def offline_round(dataset: Path, round_k: int, init: Path, out: Path, tcfg: Trai
         raise FlowproError(f"{init} takes a {policy.cfg.state_dim}-dim input but {dataset}'s frames give {width} "
                            "(observation.state + observation.environment_state)")
     ref = None
-    if tcfg.method in PREFERENCE_METHODS:
+    if method_spec(tcfg.method).needs_reference:
         ref = copy.deepcopy(policy) if reference is None else load_checkpoint(reference)[0]
         ref.requires_grad_(False).eval()
     sizes = {b: len(v) for b, v in buffers.items()}
