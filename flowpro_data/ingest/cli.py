@@ -46,7 +46,8 @@ examples:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="flowpro-ingest", description=DESCRIPTION, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("inputs", nargs="*", metavar="LOG_OR_DIR", help=".mcap, .bag or .db3 files, ROS 2 bags, or directories")
+    p.add_argument("inputs", nargs="*", metavar="LOG_OR_DIR",
+                   help=".mcap, .bag or .db3 files, ROS 2 bags, or directories")
     p.add_argument("--out", required=True, type=Path, metavar="DATASET", help="dataset directory to write")
     p.add_argument("--recipe", metavar="R", help="recipe name (e.g. sim_bimanual) or path to a .toml file")
     p.add_argument("--task", help="task string for logs without episode_start events")
