@@ -1,7 +1,7 @@
 """The chunk-quality replay audit of a simulator dataset's pairs table (flowpro_data.sim.replay).
 
 Usage (from the repository root, with the package installed):
-    .venv/bin/python bench/pairs/replay.py DATASET --round K [--frames H] [--max-states 60] [--seed 0]
+    .venv/bin/python -m bench.pairs.replay DATASET --round K [--frames H] [--max-states 60] [--seed 0]
         [--time-limit-s 15] [--ignore-valid] [--json out.json]
 
 For each preference tuple (or a random sample of ``--max-states``), the simulator is reset to its state

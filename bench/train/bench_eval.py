@@ -8,8 +8,8 @@ episodes per second of each and their ratio, simulated seconds per second (robus
 early successes in the two sets) and their ratio, and on the common episodes whether success flags and
 completion times agree.
 
-    .venv/bin/python bench/train/bench_eval.py                        # a freshly initialised head
-    .venv/bin/python bench/train/bench_eval.py --checkpoint RUN/round-000/checkpoint --noise-scale 0
+    .venv/bin/python -m bench.train.bench_eval                        # a freshly initialised head
+    .venv/bin/python -m bench.train.bench_eval --checkpoint RUN/round-000/checkpoint --noise-scale 0
 
 Without ``--checkpoint`` the head is freshly initialised at ``flowpro-train``'s default size (hidden 256,
 depth 3, the 17-dim state): it solves nothing, so every episode runs to the time limit.
