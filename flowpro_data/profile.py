@@ -23,6 +23,8 @@ CAMERA_TOPIC_SUFFIX: Final = "/compressed"
 
 METADATA_NAME: Final = "flowpro"
 """Name of the MCAP metadata record holding the session's task and recipe (optional)."""
+METADATA_TASK_KEY: Final = "task"
+"""Key of the task string in that record (a recipe's ``task_metadata`` can name another record and key)."""
 
 Encoding = Literal["cdr", "json"]
 ENCODINGS: Final[tuple[Encoding, ...]] = ("cdr", "json")
@@ -37,6 +39,8 @@ SCHEMA_COMPRESSED_IMAGE: Final = "sensor_msgs/msg/CompressedImage"
 SCHEMA_JSON_JOINT_STATE: Final = "sensor_msgs/msg/JointState"
 SCHEMA_JSON_COMPRESSED_IMAGE: Final = "foxglove.CompressedImage"
 SCHEMA_EVENT: Final = "flowpro.Event"
+SCHEMA_STRING: Final = "std_msgs/msg/String"
+"""The events topic's type in ROS bags (and ROS 2 CDR channels): its ``data`` is the JSON event."""
 
 _HEADER_DEFS: Final = """
 ================================================================================

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from flowpro_data.console import setup_logging
 from flowpro_data.errors import FlowproError
@@ -16,7 +17,8 @@ v3.0 dataset. Every contiguous control segment becomes one episode; frames carry
 (0 autonomous, 1 rolled-back policy segment, 2 operator correction) and intervention.index, and
 meta/interventions.parquet lists every intervention. The rewind and scene reset are not written.
 
-Inputs may be .mcap files, directories of them, or ROS 2 bag directories (metadata.yaml + .mcap).
+Inputs may be .mcap files, ROS 1 .bag files, ROS 2 bags (a directory with metadata.yaml and .mcap or
+.db3 files, or a lone .db3), or directories of them. Cameras may be JPEG/PNG or raw 8-bit images.
 Without --recipe, joint names come from the JointState messages on /joint_states and /action,
 cameras from /camera/NAME/compressed, and the frame rate is 30 fps.
 
@@ -44,7 +46,8 @@ examples:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="flowpro-ingest", description=DESCRIPTION, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("inputs", nargs="*", metavar="LOG_OR_DIR", help=".mcap files, directories, or ROS 2 bags")
+    p.add_argument("inputs", nargs="*", metavar="LOG_OR_DIR",
+                   help=".mcap, .bag or .db3 files, ROS 2 bags, or directories")
     p.add_argument("--out", required=True, type=Path, metavar="DATASET", help="dataset directory to write")
     p.add_argument("--recipe", metavar="R", help="recipe name (e.g. sim_bimanual) or path to a .toml file")
     p.add_argument("--task", help="task string for logs without episode_start events")
@@ -64,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --from-lerobot: seconds of policy execution before each takeover that become "
                    "tau_l (default: the recipe's dataset.takeover_negative_s with --recipe, else 1)")
     p.add_argument("-v", "--verbose", action="count", default=0)
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("-q", "--quiet", action="store_true", help="print only errors and rejected logs (on stderr)")
     return p
 
 
@@ -85,10 +88,28 @@ def main(argv: list[str] | None = None) -> int:
     except FlowproError as exc:
         print(f"flowpro-ingest: error: {exc}", file=sys.stderr)
         return 2
-    if not args.quiet:
+    _print_outcome(report, report_path, args.quiet)
+    return report.exit_code
+
+
+def _print_outcome(report: Any, report_path: Path, quiet: bool) -> None:
+    """The summary on stdout; with -q only what went wrong, on stderr: every rejected log (or left-out
+    source episode) and every error, so a failing run is never silent (its exit status alone says little)."""
+    if not quiet:
         print(report.summary())
         print(f"report: {report_path}")
-    return report.exit_code
+        return
+    if hasattr(report, "logs"):  # an IngestReport
+        lines = [f"{r.log}: {r.status}: {e}" for r in report.logs for e in (r.errors or ["(no message)"])
+                 if r.status == "rejected" or r.errors]
+    else:  # an ImportReport (--from-lerobot)
+        lines = [f"{report.source}: left out: {r}" for r in report.rejected]
+    if report.exit_code != 0 and not report.dataset_written:
+        lines.append(f"dataset {report.dataset} was not changed")
+    for line in lines:
+        print(f"flowpro-ingest: {line}", file=sys.stderr)
+    if lines:
+        print(f"flowpro-ingest: report: {report_path}", file=sys.stderr)
 
 
 LOG_ONLY_OPTIONS = ("task", "append", "force", "codec")
@@ -125,9 +146,7 @@ def _from_lerobot(args: argparse.Namespace, report_path: Path) -> int:
     except FlowproError as exc:
         print(f"flowpro-ingest: error: {exc}", file=sys.stderr)
         return 2
-    if not args.quiet:
-        print(report.summary())
-        print(f"report: {report_path}")
+    _print_outcome(report, report_path, args.quiet)
     return report.exit_code
 
 

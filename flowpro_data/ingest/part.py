@@ -18,10 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from flowpro_data import profile
 from flowpro_data.console import get_logger
 from flowpro_data.errors import FlowproError, LogError, OutputError, clip
-from flowpro_data.ingest.reader import Decoders, LogReader
 from flowpro_data.ingest.resample import (
     contiguous_runs,
     grid_times_ns,
@@ -29,16 +27,11 @@ from flowpro_data.ingest.resample import (
     interpolate_joints,
     nearest_index,
 )
-from flowpro_data.ingest.segments import (
-    PHASE_AUTONOMOUS,
-    PHASE_CORRECTION,
-    PHASE_ROLLED_BACK,
-    SessionEpisode,
-    plan_episodes,
-)
-from flowpro_data.ingest.source import LogSource
-from flowpro_data.ingest.streams import IMAGE_SCHEMAS, LogStreams, collect_streams, image_bytes
+from flowpro_data.ingest.segments import SessionEpisode, plan_episodes
+from flowpro_data.ingest.source import LogMessages, LogSource, open_log
+from flowpro_data.ingest.streams import IMAGE_SCHEMAS, LogStreams, collect_streams, frame_payload
 from flowpro_data.ingest.video import CameraEncoder, CameraJob, writing
+from flowpro_data.keys import PHASE_AUTONOMOUS, PHASE_CORRECTION, PHASE_ROLLED_BACK
 from flowpro_data.recipe import Recipe, VideoSettings
 
 PART_JSON = "part.json"
@@ -75,7 +68,7 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
     t0 = time.perf_counter()
     part_dir.mkdir(parents=True, exist_ok=True)
     recipe = opts.recipe
-    reader = LogReader(source, recipe.limits.max_chunk_bytes)
+    reader = open_log(source, recipe.limits.max_chunk_bytes)
     streams = collect_streams(reader, recipe)
     warnings = list(streams.warnings)
     task = _default_task(opts, streams)
@@ -86,9 +79,10 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
     pieces: list[_Piece] = []
     for ep in plan.episodes:
         if ep.task is None:
-            raise LogError("the log has no events and no task: pass --task, set 'task' in the recipe, or "
-                           f"record an MCAP metadata record {profile.METADATA_NAME!r} with a 'task' key",
-                           path=source.name)
+            record, key = recipe.task_metadata
+            raise LogError("the log has no events and no task: pass --task, set 'task' in the recipe, record "
+                           f"an MCAP metadata record {record!r} with a {key!r} key, or name the record and key "
+                           "that hold the task in the recipe's [task_metadata]", path=source.name)
         for si in range(len(ep.segments)):
             pieces += resample_segment(ep, si, streams, recipe, opts, warnings)
     interventions = _locate_interventions(plan.episodes, pieces, warnings)
@@ -103,8 +97,10 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
 
 
 def _default_task(opts: IngestOptions, streams: LogStreams) -> str | None:
-    """The task of logs without episode_start events: --task, then MCAP metadata, then the recipe."""
-    meta_task = streams.metadata.get(profile.METADATA_NAME, {}).get("task")
+    """The task of logs without episode_start events (an episode_start's own task always wins): --task, then
+    the log's metadata record and key that the recipe's ``task_metadata`` names, then the recipe's task."""
+    record, key = opts.recipe.task_metadata
+    meta_task = streams.metadata.get(record, {}).get(key)
     return opts.task or meta_task or opts.recipe.task
 
 
@@ -208,7 +204,7 @@ def _frames(pieces: list[_Piece], ep: SessionEpisode, iid: int, phase: int, last
     return [pi, int(idx[0]), int(idx[-1])]
 
 
-def _encode_videos(reader: LogReader, streams: LogStreams, pieces: list[_Piece], part_dir: Path,
+def _encode_videos(reader: LogMessages, streams: LogStreams, pieces: list[_Piece], part_dir: Path,
                    opts: IngestOptions, warnings: list[str]) -> list[dict[str, Any]]:
     """Pass 2: stream the camera messages again, decode the needed frames and encode each camera's mp4."""
     if not streams.cameras:
@@ -227,7 +223,7 @@ def _encode_videos(reader: LogReader, streams: LogStreams, pieces: list[_Piece],
         topic_to_cam[cam.topic] = cam.name
     for enc in encoders.values():
         enc.start()
-    decoders = Decoders(reader.source.name)
+    decoders = reader.make_decoders()
     seen = dict.fromkeys(topic_to_cam, 0)
     error: BaseException | None = None
     try:
@@ -239,7 +235,8 @@ def _encode_videos(reader: LogReader, streams: LogStreams, pieces: list[_Piece],
             seen[info.topic] = ordinal + 1
             enc = encoders[name]
             if enc.wants(ordinal):
-                data, _ = image_bytes(decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data))
+                data = frame_payload(decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data), info.topic,
+                                     reader.source.name)
                 enc.put(ordinal, data)
     except BaseException as exc:  # stop every encoder before raising (a failed one raises from put)
         error = exc

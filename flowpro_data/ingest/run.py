@@ -29,7 +29,7 @@ from flowpro_data.errors import QUOTE_LIMIT, DatasetError, FlowproError, OutputE
 from flowpro_data.ingest.part import IngestOptions, build_part_safely, load_part
 from flowpro_data.ingest.source import LogSource, discover_logs
 from flowpro_data.ingest.video import os_cause
-from flowpro_data.keys import FLOWPRO_META_PATH
+from flowpro_data.keys import FLOWPRO_META_PATH, INFO_PATH
 from flowpro_data.recipe import H264_VIDEO, VIDEO_CODECS, Recipe, VideoSettings, inferred_recipe, load_recipe
 
 log = get_logger("ingest")
@@ -149,7 +149,7 @@ LOCK_NAME = "lock"
 
 def is_flowpro_dataset(path: Path) -> bool:
     """True when ``path`` is a dataset flowpro wrote (LeRobot meta/info.json and flowpro's own metadata)."""
-    return (path / "meta" / "info.json").is_file() and (path / FLOWPRO_META_PATH).is_file()
+    return (path / INFO_PATH).is_file() and (path / FLOWPRO_META_PATH).is_file()
 
 
 def check_output(out: Path, inputs: list[Path], *, append: bool, overwrite: bool) -> None:
@@ -171,7 +171,7 @@ def check_output(out: Path, inputs: list[Path], *, append: bool, overwrite: bool
         return
     what = "a file" if out.is_file() else "a symbolic link" if out.is_symlink() else "a directory"
     raise DatasetError(f"refusing to {'overwrite' if overwrite else 'append to'} {out}: it is {what}, not a "
-                       f"flowpro dataset (no meta/info.json and {FLOWPRO_META_PATH}); delete it yourself or "
+                       f"flowpro dataset (no {INFO_PATH} and {FLOWPRO_META_PATH}); delete it yourself or "
                        "choose another --out")
 
 
@@ -277,7 +277,7 @@ def _run_locked(cfg: IngestConfig, out: Path, stage: Path) -> IngestReport:
     elif cfg.codec == "libsvtav1":
         video = replace(VideoSettings(), crf=video.crf if video.codec == "libsvtav1" else 30)
     if append:
-        info = json.loads((out / "meta" / "info.json").read_text()) if (out / "meta" / "info.json").exists() else {}
+        info = json.loads((out / INFO_PATH).read_text()) if (out / INFO_PATH).exists() else {}
         if info and int(info.get("fps", recipe.fps)) != recipe.fps:
             raise DatasetError(f"{out} has {info['fps']} fps but the recipe {recipe.name} resamples to "
                                f"{recipe.fps} fps; append with the recipe the dataset was built with")
@@ -291,7 +291,7 @@ def _run_locked(cfg: IngestConfig, out: Path, stage: Path) -> IngestReport:
     reports: list[LogReport] = []
     known: set[str] = set()
     if append and not cfg.force:
-        meta_path = out / "meta" / "flowpro.json"
+        meta_path = out / FLOWPRO_META_PATH
         if meta_path.exists():
             known = {s["sha256"] for s in json.loads(meta_path.read_text())["sources"]}
     todo: list[tuple[int, LogSource, str, Path]] = []

@@ -8,6 +8,7 @@ counted (duplicate or non-monotonic timestamps), as are joint states holding NaN
 from __future__ import annotations
 
 import base64
+import json
 import struct
 from dataclasses import dataclass, field
 from typing import Any
@@ -16,15 +17,29 @@ import cv2
 import numpy as np
 
 from flowpro_data import profile
-from flowpro_data.errors import JointNameError, MissingTopicError, clip
-from flowpro_data.ingest.reader import ChannelInfo, Decoders, LogReader
+from flowpro_data.errors import JointNameError, MissingTopicError, SchemaError, clip
+from flowpro_data.ingest.reader import ChannelInfo
+from flowpro_data.ingest.source import LogMessages, MessageDecoders
 from flowpro_data.recipe import DEFAULT_MAX_IMAGE_PIXELS, Recipe
 
 JOINT_STATE_SCHEMAS = (profile.SCHEMA_JOINT_STATE,)
-IMAGE_SCHEMAS = (profile.SCHEMA_COMPRESSED_IMAGE,)
-IMAGE_LIKE_SCHEMAS = (profile.SCHEMA_COMPRESSED_IMAGE, profile.SCHEMA_JSON_COMPRESSED_IMAGE, "sensor_msgs/msg/Image",
-                      "foxglove.RawImage", "foxglove_msgs/msg/CompressedImage", "foxglove_msgs/msg/RawImage")
-"""Schemas of image topics: one that no camera takes is named in a warning rather than ignored silently."""
+COMPRESSED_IMAGE_SCHEMAS = (profile.SCHEMA_COMPRESSED_IMAGE, profile.SCHEMA_JSON_COMPRESSED_IMAGE,
+                            "foxglove_msgs/msg/CompressedImage")
+RAW_IMAGE_SCHEMAS = ("sensor_msgs/msg/Image", "foxglove.RawImage", "foxglove_msgs/msg/RawImage")
+IMAGE_SCHEMAS = (*COMPRESSED_IMAGE_SCHEMAS, *RAW_IMAGE_SCHEMAS)
+"""What a camera topic may carry: compressed frames (JPEG/PNG) or raw pixels, as ROS 2 or foxglove types."""
+
+RAW_ENCODINGS: dict[str, tuple[int, int | None]] = {
+    "rgb8": (3, cv2.COLOR_RGB2BGR), "bgr8": (3, None), "rgba8": (4, cv2.COLOR_RGBA2BGR),
+    "bgra8": (4, cv2.COLOR_BGRA2BGR), "mono8": (1, cv2.COLOR_GRAY2BGR), "8UC3": (3, None),
+    "8UC1": (1, cv2.COLOR_GRAY2BGR),
+}
+"""Raw image encodings (sensor_msgs/image_encodings) that become video: channels, OpenCV code to BGR."""
+NOT_YET_ENCODINGS = {"16UC1": "depth in mm", "32FC1": "depth in m", "mono16": "16-bit grey", "16SC1": "depth",
+                     "rgb16": "16-bit colour", "bgr16": "16-bit colour", "rgba16": "16-bit colour",
+                     "bgra16": "16-bit colour"}
+"""Encodings recognised but not turned into video yet (lerobot videos are 8-bit colour)."""
+EVENT_SCHEMAS = (profile.SCHEMA_STRING,)
 
 
 @dataclass
@@ -130,7 +145,51 @@ def image_bytes(msg: Any) -> tuple[bytes, str]:
     fmt = str(_get(msg, "format") or "")
     if isinstance(data, str):
         data = base64.b64decode(data)
-    return bytes(data or b""), fmt
+    return (b"" if data is None else bytes(data)), fmt  # bytes, or the numpy array rosbags decodes
+
+
+def frame_payload(msg: Any, topic: str, path: str) -> bytes | np.ndarray:
+    """What the video encoder takes for a decoded camera message: compressed bytes, or a BGR array for a
+    raw image (None-free: a raw frame of the wrong size becomes an empty array, which counts as corrupt)."""
+    if _get(msg, "encoding") is None:
+        return image_bytes(msg)[0]
+    img = raw_image_bgr(msg, topic, path)
+    return img if img is not None else np.zeros((0, 0, 3), np.uint8)
+
+
+def raw_image_shape(msg: Any, topic: str, path: str) -> tuple[int, int] | None:
+    """(height, width) of a raw image message after checking its encoding and buffer size; None when its
+    buffer is too small for them (a corrupt frame). SchemaError for encodings not turned into video."""
+    encoding = str(_get(msg, "encoding") or "")
+    if encoding in NOT_YET_ENCODINGS:
+        raise SchemaError(f"raw image encoding {encoding!r} ({NOT_YET_ENCODINGS[encoding]}) is not supported yet; "
+                          f"leave the topic out of the recipe's [cameras] (8-bit encodings that work: "
+                          f"{', '.join(RAW_ENCODINGS)})", path=path, topic=topic)
+    if encoding not in RAW_ENCODINGS:
+        raise SchemaError(f"raw image encoding {encoding!r} is not supported; supported: "
+                          f"{', '.join(RAW_ENCODINGS)}", path=path, topic=topic)
+    channels = RAW_ENCODINGS[encoding][0]
+    h, w = int(_get(msg, "height") or 0), int(_get(msg, "width") or 0)
+    step = int(_get(msg, "step") or w * channels)
+    data = _get(msg, "data")
+    size = len(base64.b64decode(data)) if isinstance(data, str) else (0 if data is None else len(data))
+    if h <= 0 or w <= 0 or step < w * channels or size < step * h:
+        return None
+    return h, w
+
+
+def raw_image_bgr(msg: Any, topic: str, path: str) -> np.ndarray | None:
+    """A raw image message (sensor_msgs/Image or foxglove RawImage) as a BGR uint8 (H, W, 3) array; row
+    padding (step > width * channels) is dropped. None when the buffer is too small."""
+    if raw_image_shape(msg, topic, path) is None:
+        return None
+    channels, code = RAW_ENCODINGS[str(_get(msg, "encoding"))]
+    h, w = int(_get(msg, "height")), int(_get(msg, "width"))
+    step = int(_get(msg, "step") or w * channels)
+    data = _get(msg, "data")
+    buf = np.frombuffer(base64.b64decode(data) if isinstance(data, str) else bytes(data), dtype=np.uint8)
+    img = buf[:step * h].reshape(h, step)[:, :w * channels].reshape(h, w, channels)
+    return cv2.cvtColor(img, code) if code is not None else np.ascontiguousarray(img)
 
 
 def cdr_image_payload(data: bytes | memoryview) -> memoryview | None:
@@ -207,9 +266,12 @@ def looks_like_image(data: bytes | memoryview) -> bool:
     return view[:8] == _PNG_SIGNATURE
 
 
-def decode_image_bgr(data: bytes, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray | None:
+def decode_image_bgr(data: bytes | np.ndarray, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray | None:
     """Decode JPEG/PNG bytes to a BGR uint8 (H, W, 3) array, or None when corrupt or when its header declares
-    more than ``max_pixels`` pixels (checked before decoding: a 2 KB PNG may claim 30000x30000)."""
+    more than ``max_pixels`` pixels (checked before decoding: a 2 KB PNG may claim 30000x30000); a raw frame
+    already converted by frame_payload passes through (None when it was empty)."""
+    if isinstance(data, np.ndarray) and data.ndim == 3:
+        return data if data.size else None
     size = image_declared_size(data) if len(data) else None
     if size is None or size[0] * size[1] > max_pixels:
         return None
@@ -252,10 +314,19 @@ def camera_topics(recipe: Recipe, topics: list[str]) -> dict[str, str]:
     return dict(sorted(found.items()))
 
 
-def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
+def inferred_camera_name(topic: str) -> str | None:
+    """NAME for /camera/NAME/compressed or a raw /camera/NAME/image_raw topic (no recipe cameras), else None."""
+    name = profile.camera_name_from_topic(topic)
+    if name is None and topic.startswith(profile.CAMERA_TOPIC_PREFIX) and topic.endswith("/image_raw"):
+        name = topic[len(profile.CAMERA_TOPIC_PREFIX):-len("/image_raw")] or None
+        name = name if name and "/" not in name else None
+    return name
+
+
+def collect_streams(reader: LogMessages, recipe: Recipe) -> LogStreams:
     """Pass 1: read the whole log once and return its streams (see module docstring)."""
     path = reader.source.name
-    decoders = Decoders(path)
+    decoders = reader.make_decoders()
     counts: dict[str, TopicCounts] = {}
     joints: dict[str, _JointAcc] = {t: _JointAcc(t) for t in (*recipe.topics.state, *recipe.topics.action,
                                                              *recipe.topics.environment_state)}
@@ -264,6 +335,7 @@ def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
         if recipe.cameras is not None else None
     events: list[RawEvent] = []
     warnings: list[str] = []
+    skipped: set[str] = set()
     t_first, t_last = None, None
     for info, msg in reader.messages():
         topic = info.topic
@@ -276,16 +348,27 @@ def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
         elif topic == recipe.topics.events:
             c = counts.setdefault(topic, TopicCounts())
             c.received += 1
-            events.append(_event(info, msg))
+            events.append(_event(info, msg, decoders))
             c.kept += 1
-        else:
-            name = cam_by_topic.get(topic) if cam_by_topic is not None else profile.camera_name_from_topic(topic)
+        elif topic not in skipped:
+            name = cam_by_topic.get(topic) if cam_by_topic is not None else inferred_camera_name(topic)
             if name is None:
+                if info.schema_name in IMAGE_SCHEMAS:
+                    skipped.add(topic)
+                    warnings.append(f"file {path}, topic {topic}: carries images ({info.schema_name}) but is not "
+                                    "a camera of the recipe; name it in the recipe's [cameras] to ingest it")
                 continue
             c = counts.setdefault(topic, TopicCounts())
             c.received += 1
             acc = cams.setdefault(topic, _CamAcc(name, topic))
-            _add_camera_frame(acc, decoders, info, msg, c, path, warnings, recipe.limits.max_image_pixels)
+            try:
+                _add_camera_frame(acc, decoders, info, msg, c, path, warnings, recipe.limits.max_image_pixels)
+            except SchemaError as exc:
+                if cam_by_topic is not None:  # the recipe asked for this camera: the log cannot be ingested
+                    raise
+                skipped.add(topic)  # an inferred camera the ingest cannot use: say so and go on
+                del cams[topic]
+                warnings.append(f"{exc}; camera {name!r} skipped")
     warnings = reader.problems.warnings + warnings
     topics = reader.topics()
     try:
@@ -296,16 +379,15 @@ def collect_streams(reader: LogReader, recipe: Recipe) -> LogStreams:
         if not reader.problems.warnings:
             raise
         raise MissingTopicError(f"{exc}; reading the file: {reader.problems.warnings[0]}") from None
-    untaken = sorted({i.topic for i in reader.channels.values()
-                      if i.schema_name in IMAGE_LIKE_SCHEMAS and i.topic not in cams})
-    if untaken:
-        where = ("the recipe's [cameras] table" if recipe.cameras is not None
-                 else "/camera/NAME/compressed topics (or a recipe's [cameras] table)")
-        warnings.append(f"file {path}: image topic(s) {clip(', '.join(untaken))} taken by no camera and ignored; "
-                        f"cameras come from {where}")
     state = _ordered(state, recipe.expected_state_joints, "state", path)
     action = _ordered(action, recipe.expected_action_joints, "action", path)
     environment = [_finish_joint(joints[t], recipe, path) for t in recipe.topics.environment_state if t in topics]
+    check_unique_names(environment, "environment state", path)
+    for topic, rename in recipe.topics.joint_rename.items():
+        unknown = sorted(set(rename) - set(joints[topic].names or ())) if topic in joints else []
+        if topic in joints and joints[topic].names is not None and unknown:
+            warnings.append(f"file {path}, topic {topic}: the recipe renames joint(s) {unknown} that the topic "
+                            f"does not publish (it publishes {list(joints[topic].names or ())})")
     cameras = []
     for topic, acc in cams.items():
         if not acc.sizes:
@@ -343,7 +425,7 @@ def _advance(last_t: int, t: int, c: TopicCounts) -> bool:
     return True
 
 
-def _add_joint_state(acc: _JointAcc, decoders: Decoders, info: ChannelInfo, msg: Any, c: TopicCounts,
+def _add_joint_state(acc: _JointAcc, decoders: MessageDecoders, info: ChannelInfo, msg: Any, c: TopicCounts,
                      path: str) -> None:
     decoded = decoders.for_channel(info, JOINT_STATE_SCHEMAS)(msg.data)
     names = _get(decoded, "name")
@@ -373,15 +455,19 @@ def _add_joint_state(acc: _JointAcc, decoders: Decoders, info: ChannelInfo, msg:
     c.kept += 1
 
 
-def _add_camera_frame(acc: _CamAcc, decoders: Decoders, info: ChannelInfo, msg: Any, c: TopicCounts,
+def _add_camera_frame(acc: _CamAcc, decoders: MessageDecoders, info: ChannelInfo, msg: Any, c: TopicCounts,
                       path: str, warnings: list[str], max_pixels: int) -> None:
     """Index one camera message: its sensor time and the size its image header declares (no decoding).
     A frame without a JPEG/PNG header is corrupt; one declaring more than ``max_pixels`` is dropped alone."""
     ordinal = acc.n_seen
     acc.n_seen += 1
+    if info.schema_name in RAW_IMAGE_SCHEMAS:
+        _add_raw_frame(acc, decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data), ordinal, msg, c, path, warnings,
+                       max_pixels)
+        return
     t = -1
     payload: bytes | memoryview | None = None
-    if info.message_encoding == "cdr" and info.schema_name in IMAGE_SCHEMAS:
+    if info.message_encoding == "cdr" and info.schema_name == profile.SCHEMA_COMPRESSED_IMAGE:
         t = cdr_image_stamp_ns(msg.data, msg.log_time)
         payload = cdr_image_payload(msg.data)
     if t < 0 or payload is None or not acc.checked:
@@ -390,6 +476,12 @@ def _add_camera_frame(acc: _CamAcc, decoders: Decoders, info: ChannelInfo, msg: 
         t = sensor_time_ns(decoded, msg.log_time)
         acc.checked = True
     size = image_declared_size(payload) if looks_like_image(payload) else None
+    _index_frame(acc, size, t, ordinal, c, path, warnings, max_pixels)
+
+
+def _index_frame(acc: _CamAcc, size: tuple[int, int] | None, t: int, ordinal: int, c: TopicCounts, path: str,
+                 warnings: list[str], max_pixels: int) -> None:
+    """Keep frame ``ordinal`` of (height, width) ``size`` (None: corrupt) stamped ``t`` in the camera index."""
     if size is None:
         c.corrupt += 1
         return
@@ -409,26 +501,72 @@ def _add_camera_frame(acc: _CamAcc, decoders: Decoders, info: ChannelInfo, msg: 
     c.kept += 1
 
 
-def _event(info: ChannelInfo, msg: Any) -> RawEvent:
-    import json
+def _add_raw_frame(acc: _CamAcc, decoded: Any, ordinal: int, msg: Any, c: TopicCounts, path: str,
+                   warnings: list[str], max_pixels: int) -> None:
+    """Pass 1 for a raw image: check encoding and size (the pixels are converted in pass 2 only)."""
+    shape = raw_image_shape(decoded, acc.topic, path)
+    _index_frame(acc, shape, sensor_time_ns(decoded, msg.log_time), ordinal, c, path, warnings, max_pixels)
 
+
+def _event(info: ChannelInfo, msg: Any, decoders: MessageDecoders) -> RawEvent:
+    """A JSON event: the payload of a JSON channel, or the text of a std_msgs/String (ROS bags, ROS 2 CDR)."""
     try:
-        payload = json.loads(msg.data)
-    except (ValueError, UnicodeDecodeError) as exc:
+        if info.message_encoding == "json":
+            text = msg.data
+        else:
+            text = _get(decoders.for_channel(info, EVENT_SCHEMAS)(msg.data), "data")
+        payload = json.loads(text)
+    except (ValueError, UnicodeDecodeError, TypeError) as exc:
         return RawEvent(msg.log_time, None, f"not valid JSON ({exc})")
     return RawEvent(msg.log_time, payload, profile.event_problem(payload))
 
 
 def _finish_joint(acc: _JointAcc, recipe: Recipe, path: str) -> JointSeries:
+    """The topic's series under its dataset joint names (the recipe's per-topic rename map and prefix)."""
     if acc.names is None:
         raise MissingTopicError("no decodable JointState message", path=path, topic=acc.topic)
-    return JointSeries(acc.topic, acc.names, np.asarray(acc.t, dtype=np.int64),
+    names = recipe.topics.dataset_joint_names(acc.topic, acc.names)
+    return JointSeries(acc.topic, names, np.asarray(acc.t, dtype=np.int64),
                        np.asarray(acc.q, dtype=np.float64).reshape(len(acc.t), len(acc.names)))
+
+
+def suggested_prefix(topic: str) -> str:
+    """A joint-name prefix for ``topic``: its first path segment (/left/joint_states -> left_)."""
+    parts = [p for p in topic.split("/") if p]
+    return ("_".join(parts[:1]) or "topic") + "_"
+
+
+def check_unique_names(series: list[JointSeries], role: str, path: str) -> None:
+    """JointNameError when one dataset feature would hold a joint name twice, suggesting per-topic prefixes."""
+    first_topic: dict[str, str] = {}
+    repeats: list[str] = []
+    clash_topics: dict[str, None] = {}
+    for s in series:
+        for n in s.names:
+            if n in first_topic:
+                repeats.append(f"{n!r} on {first_topic[n]} and {s.topic}")
+                clash_topics.update(dict.fromkeys((first_topic[n], s.topic)))
+            else:
+                first_topic[n] = s.topic
+    if not repeats:
+        return
+    if len(clash_topics) > 1:
+        prefixes = {t: suggested_prefix(t) for t in clash_topics}
+        if len(set(prefixes.values())) < len(prefixes):
+            prefixes = {t: f"{suggested_prefix(t)[:-1]}{i}_" for i, t in enumerate(clash_topics)}
+        hint = ("give each topic a prefix in the recipe: [topics.joint_prefix] "
+                + ", ".join(f'"{t}" = "{p}"' for t, p in prefixes.items()))
+    else:
+        hint = "rename the repeated joints of that topic in the recipe's [topics.joint_rename]"
+    raise JointNameError(f"{role} joint names repeat: {'; '.join(repeats[:6])}"
+                         + (f" (and {len(repeats) - 6} more)" if len(repeats) > 6 else "") + f"; {hint}",
+                         path=path, topic=",".join(clash_topics))
 
 
 def _ordered(series: list[JointSeries], expected: tuple[str, ...] | None, role: str, path: str
              ) -> list[JointSeries]:
     """Check the concatenated joint names against the recipe and reorder each topic's columns to it."""
+    check_unique_names(series, role, path)
     found = [n for s in series for n in s.names]
     if expected is None:
         return series

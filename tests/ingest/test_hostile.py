@@ -494,7 +494,7 @@ def test_image_topics_taken_by_no_camera_are_listed(tmp_path: Path) -> None:
     code, rep = run(tmp_path, log, extra=("--codec", "h264"))
     assert code == 0
     warnings = rep["logs"][0]["warnings"]
-    assert any(f"file {log}: image topic(s) /camera/top/color/compressed taken by no camera and ignored" in w
+    assert any(f"file {log}, topic /camera/top/color/compressed: carries images" in w and "not a camera" in w
                for w in warnings), warnings
 
 
