@@ -27,6 +27,7 @@ from lerobot.datasets.io_utils import write_info
 
 from flowpro_data import __version__, profile
 from flowpro_data.errors import DatasetError
+from flowpro_data.ingest.record import AddedPart, PartRecord
 from flowpro_data.keys import (  # noqa: F401 (re-exported: the names of contract 2)
     ACTION,
     CHUNK_FILE_GLOB,
@@ -72,18 +73,19 @@ def image_stats(samples_rgb_chw: np.ndarray) -> dict[str, np.ndarray]:
     return {k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in stats.items()}
 
 
-def dataset_features(record: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """The LeRobot features of a part (without lerobot's default index/timestamp features)."""
+def dataset_features(record: PartRecord) -> dict[str, dict[str, Any]]:
+    """The LeRobot features of a part (without lerobot's default index/timestamp features); names are lists,
+    as info.json holds them."""
     features: dict[str, dict[str, Any]] = {
-        OBS_STATE: {"dtype": "float32", "shape": (len(record["state_names"]),), "names": record["state_names"]},
-        ACTION: {"dtype": "float32", "shape": (len(record["action_names"]),), "names": record["action_names"]},
+        OBS_STATE: {"dtype": "float32", "shape": (len(record.state_names),), "names": list(record.state_names)},
+        ACTION: {"dtype": "float32", "shape": (len(record.action_names),), "names": list(record.action_names)},
     }
-    env_names = record.get("environment_names") or []
+    env_names = list(record.environment_names)
     if env_names:
         features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (len(env_names),), "names": env_names}
-    for cam in record["cameras"]:
-        features[camera_key(cam["name"])] = {"dtype": "video", "shape": (cam["height"], cam["width"], 3),
-                                             "names": ["height", "width", "channels"]}
+    for cam in record.cameras:
+        features[camera_key(cam.name)] = {"dtype": "video", "shape": (cam.height, cam.width, 3),
+                                          "names": ["height", "width", "channels"]}
     features[PHASE] = {"dtype": "int64", "shape": (1,), "names": None}
     features[INTERVENTION_INDEX] = {"dtype": "int64", "shape": (1,), "names": None}
     return features
@@ -114,7 +116,7 @@ class DatasetAssembler:
     """Builds (or extends) a dataset directory from parts; call add_part() per log, then finish()."""
 
     def __init__(self, root: Path, *, repo_id: str, recipe: Recipe, video: VideoSettings, append: bool,
-                 first_record: dict[str, Any]) -> None:
+                 first_record: PartRecord) -> None:
         self.root = root
         self.recipe = recipe
         self.video = video
@@ -140,10 +142,10 @@ class DatasetAssembler:
     def known_hashes(self) -> set[str]:
         return {s["sha256"] for s in self.flowpro_meta["sources"]}
 
-    def mismatch(self, record: dict[str, Any]) -> str | None:
+    def mismatch(self, record: PartRecord) -> str | None:
         return features_mismatch(self.features, dataset_features(record))
 
-    def add_part(self, record: dict[str, Any], arrays: dict[str, np.ndarray], part_dir: Path) -> dict[str, Any]:
+    def add_part(self, record: PartRecord, arrays: dict[str, np.ndarray], part_dir: Path) -> AddedPart:
         """Append one part's episodes; returns what was added (episode range, frames, interventions)."""
         fps = self.recipe.fps
         lengths = arrays["lengths"]
@@ -153,17 +155,17 @@ class DatasetAssembler:
         episode_index = np.repeat(np.arange(first_episode, first_episode + len(lengths)), lengths)
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
         frame_index = np.arange(n) - np.repeat(starts, lengths)
-        tasks = [e["task"] for e in record["episodes"]]
+        tasks = [e.task for e in record.episodes]
         self.meta.save_episode_tasks(list(dict.fromkeys(tasks)))
         task_index = np.repeat([self.meta.get_task_index(t) for t in tasks], lengths)
         ivid_map = {}
-        for row in record["interventions"]:
-            ivid_map[(row["session_episode"], row["log_intervention_id"])] = self.next_intervention
+        for row in record.interventions:
+            ivid_map[(row.session_episode, row.log_intervention_id)] = self.next_intervention
             self.next_intervention += 1
         session_of_frame = np.repeat(np.arange(len(lengths)), lengths)
         index_col = np.full(n, -1, dtype=np.int64)
         for (session, local_id), global_id in ivid_map.items():
-            pieces = [i for i, e in enumerate(record["episodes"]) if e["session_episode"] == session]
+            pieces = [i for i, e in enumerate(record.episodes) if e.session_episode == session]
             mask = np.isin(session_of_frame, pieces) & (arrays["ivid"] == local_id)
             index_col[mask] = global_id
         phase = arrays["phase"].astype(np.int64)
@@ -172,7 +174,7 @@ class DatasetAssembler:
             OBS_STATE: arrays["state"].astype(np.float32),
             ACTION: arrays["action"].astype(np.float32),
             PHASE: phase,
-            **({OBS_ENV_STATE: arrays["env"].astype(np.float32)} if record.get("environment_names") else {}),
+            **({OBS_ENV_STATE: arrays["env"].astype(np.float32)} if record.environment_names else {}),
             INTERVENTION_INDEX: index_col,
             "timestamp": (frame_index / fps).astype(np.float32),
             "frame_index": frame_index.astype(np.int64),
@@ -186,30 +188,29 @@ class DatasetAssembler:
         data_path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(self._table(columns), data_path, compression="snappy")
         video_files = self._place_videos(record, part_dir)
-        for p, ep in enumerate(record["episodes"]):
+        for p, ep in enumerate(record.episodes):
             a, b = int(starts[p]), int(starts[p] + lengths[p])
             ep_data = {k: v[a:b] for k, v in columns.items()}
             stats = compute_episode_stats(ep_data, {k: self.features[k] for k in ep_data})
             metadata: dict[str, Any] = {"data/chunk_index": data_chunk, "data/file_index": data_file,
                                         "dataset_from_index": first_index + a, "dataset_to_index": first_index + b}
-            for cam in record["cameras"]:
-                key = camera_key(cam["name"])
+            for cam in record.cameras:
+                key = camera_key(cam.name)
                 chunk, file = video_files[key]
                 metadata[f"videos/{key}/chunk_index"] = chunk
                 metadata[f"videos/{key}/file_index"] = file
                 metadata[f"videos/{key}/from_timestamp"] = a / fps
                 metadata[f"videos/{key}/to_timestamp"] = b / fps
-                stats[key] = image_stats(np.load(part_dir / cam["stats_samples"][p]))
-            self.meta.save_episode(first_episode + p, int(lengths[p]), [ep["task"]], stats, metadata)
+                stats[key] = image_stats(np.load(part_dir / cam.stats_samples[p]))
+            self.meta.save_episode(first_episode + p, int(lengths[p]), [ep.task], stats, metadata)
         self._add_interventions(record, ivid_map, first_episode)
         self.new_episodes += len(lengths)
         self.flowpro_meta["sources"].append({
-            "log": record["source"], "sha256": record["sha256"],
+            "log": record.source, "sha256": record.sha256,
             "episodes": [first_episode, first_episode + len(lengths) - 1], "frames": n,
             "interventions": len(ivid_map), "ingested_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         })
-        return {"episodes": len(lengths), "frames": n, "interventions": len(ivid_map),
-                "first_episode": first_episode}
+        return AddedPart(episodes=len(lengths), frames=n, interventions=len(ivid_map), first_episode=first_episode)
 
     def finish(self) -> None:
         """Probe the videos into info.json, close lerobot's metadata writer, write our tables."""
@@ -236,34 +237,34 @@ class DatasetAssembler:
                 arrays.append(pa.array(values).cast(field.type))
         return pa.Table.from_arrays(arrays, schema=schema)
 
-    def _place_videos(self, record: dict[str, Any], part_dir: Path) -> dict[str, tuple[int, int]]:
+    def _place_videos(self, record: PartRecord, part_dir: Path) -> dict[str, tuple[int, int]]:
         placed = {}
-        for cam in record["cameras"]:
-            key = camera_key(cam["name"])
+        for cam in record.cameras:
+            key = camera_key(cam.name)
             flat = self.next_video_file[key]
             self.next_video_file[key] = flat + 1
             chunk, file = divmod(flat, self.meta.chunks_size)
             dst = self.root / self.meta.video_path.format(video_key=key, chunk_index=chunk, file_index=file)
             dst.parent.mkdir(parents=True, exist_ok=True)
-            link_or_copy(part_dir / cam["file"], dst)
+            link_or_copy(part_dir / cam.file, dst)
             placed[key] = (chunk, file)
         return placed
 
-    def _add_interventions(self, record: dict[str, Any], ivid_map: dict[tuple[str, int], int], first_episode: int
+    def _add_interventions(self, record: PartRecord, ivid_map: dict[tuple[str, int], int], first_episode: int
                            ) -> None:
         rows: dict[str, list[Any]] = {f.name: [] for f in INTERVENTIONS_SCHEMA}
-        for row in record["interventions"]:
-            neg, cor = row["negative"], row["correction"]
+        for row in record.interventions:
+            neg, cor = row.negative, row.correction
             values = {
-                "intervention_index": ivid_map[(row["session_episode"], row["log_intervention_id"])],
-                "kind": "rollback", "source_log": record["source"], "source_sha256": record["sha256"],
-                "session_episode": row["session_episode"], "log_intervention_id": row["log_intervention_id"],
+                "intervention_index": ivid_map[(row.session_episode, row.log_intervention_id)],
+                "kind": "rollback", "source_log": record.source, "source_sha256": record.sha256,
+                "session_episode": row.session_episode, "log_intervention_id": row.log_intervention_id,
                 "negative_episode_index": first_episode + neg[0], "negative_first_frame": neg[1],
                 "negative_last_frame": neg[2], "correction_episode_index": first_episode + cor[0],
                 "correction_first_frame": cor[1], "correction_last_frame": cor[2],
-                "rollback_to_ns": row["rollback_to_ns"], "intervention_ns": row["intervention_ns"],
-                "teleop_start_ns": row["teleop_start_ns"], "teleop_end_ns": row["teleop_end_ns"],
-                "session_success": row["session_success"],
+                "rollback_to_ns": row.rollback_to_ns, "intervention_ns": row.intervention_ns,
+                "teleop_start_ns": row.teleop_start_ns, "teleop_end_ns": row.teleop_end_ns,
+                "session_success": row.session_success,
             }
             for k, v in values.items():
                 rows[k].append(v)

@@ -7,19 +7,19 @@ dataset they will join; assembly gives them global indices.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Literal
 
 import numpy as np
 
 from flowpro_data.console import get_logger
 from flowpro_data.errors import FlowproError, LogError
+from flowpro_data.ingest.record import PartCamera, PartEpisode, PartIntervention, PartRecord, PieceSpan
 from flowpro_data.ingest.resample import (
     contiguous_runs,
     grid_times_ns,
@@ -63,7 +63,7 @@ class _Piece:
     cam_src: dict[str, np.ndarray]
 
 
-def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptions) -> dict[str, Any]:
+def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptions) -> PartRecord:
     """Ingest one log into ``part_dir``; returns the part record (also saved as part.json)."""
     t0 = time.perf_counter()
     part_dir.mkdir(parents=True, exist_ok=True)
@@ -170,7 +170,7 @@ def resample_segment(ep: SessionEpisode, si: int, streams: LogStreams, recipe: R
 
 
 def _locate_interventions(episodes: tuple[SessionEpisode, ...], pieces: list[_Piece], warnings: list[str]
-                          ) -> list[dict[str, Any]]:
+                          ) -> list[PartIntervention]:
     """For every intervention, the pieces and frame ranges of tau_l and tau_w (see contract 2)."""
     rows = []
     for ep in episodes:
@@ -186,26 +186,26 @@ def _locate_interventions(episodes: tuple[SessionEpisode, ...], pieces: list[_Pi
                         p.phase[drop] = PHASE_AUTONOMOUS
                         p.ivid[drop] = -1
                 continue
-            rows.append({"log_intervention_id": iv.id, "session_episode": ep.name, "negative": neg,
-                         "correction": cor, "rollback_to_ns": iv.rollback_to_ns,
-                         "intervention_ns": iv.intervention_ns, "teleop_start_ns": iv.teleop_start_ns,
-                         "teleop_end_ns": iv.teleop_end_ns, "session_success": ep.success})
+            rows.append(PartIntervention(
+                log_intervention_id=iv.id, session_episode=ep.name, negative=neg, correction=cor,
+                rollback_to_ns=iv.rollback_to_ns, intervention_ns=iv.intervention_ns,
+                teleop_start_ns=iv.teleop_start_ns, teleop_end_ns=iv.teleop_end_ns, session_success=ep.success))
     return rows
 
 
 def _frames(pieces: list[_Piece], ep: SessionEpisode, iid: int, phase: int, last: bool
-            ) -> list[int] | None:
+            ) -> PieceSpan | None:
     hits = [(pi, np.flatnonzero((p.phase == phase) & (p.ivid == iid)))
             for pi, p in enumerate(pieces) if p.session is ep]
     hits = [(pi, idx) for pi, idx in hits if len(idx)]
     if not hits:
         return None
     pi, idx = hits[-1] if last else hits[0]
-    return [pi, int(idx[0]), int(idx[-1])]
+    return pi, int(idx[0]), int(idx[-1])
 
 
 def _encode_videos(reader: LogMessages, streams: LogStreams, pieces: list[_Piece], part_dir: Path,
-                   opts: IngestOptions, warnings: list[str]) -> list[dict[str, Any]]:
+                   opts: IngestOptions, warnings: list[str]) -> list[PartCamera]:
     """Pass 2: stream the camera messages again, decode the needed frames and encode each camera's mp4."""
     if not streams.cameras:
         return []
@@ -246,9 +246,8 @@ def _encode_videos(reader: LogMessages, streams: LogStreams, pieces: list[_Piece
         if job.frames_written != len(job.frame_src):
             raise LogError(f"camera {name}: encoded {job.frames_written} frames, expected {len(job.frame_src)}",
                            path=reader.source.name)
-        out.append({"name": name, "file": job.path.name, "height": job.height, "width": job.width,
-                    "frames": job.frames_written,
-                    "stats_samples": job.stats_files})
+        out.append(PartCamera(name=name, file=job.path.name, height=job.height, width=job.width,
+                              frames=job.frames_written, stats_samples=tuple(job.stats_files)))
     return out
 
 
@@ -268,9 +267,9 @@ def _safe(name: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
 
 
-def _save(part_dir: Path, source: LogSource, sha256: str, pieces: list[_Piece], interventions: list[dict[str, Any]],
-          cameras: list[dict[str, Any]], streams: LogStreams, warnings: list[str], errors: list[str],
-          recovered: bool, seconds: float) -> dict[str, Any]:
+def _save(part_dir: Path, source: LogSource, sha256: str, pieces: list[_Piece], interventions: list[PartIntervention],
+          cameras: list[PartCamera], streams: LogStreams, warnings: list[str], errors: list[str],
+          recovered: bool, seconds: float) -> PartRecord:
     arrays = {
         "t_ns": np.concatenate([p.t_ns for p in pieces]),
         "state": np.concatenate([p.state for p in pieces]),
@@ -283,40 +282,46 @@ def _save(part_dir: Path, source: LogSource, sha256: str, pieces: list[_Piece], 
     tmp = part_dir / (PART_ARRAYS + ".tmp.npz")
     np.savez(tmp, **arrays)
     os.replace(tmp, part_dir / PART_ARRAYS)
-    record = {
-        "source": source.name,
-        "files": [str(f) for f in source.files],
-        "sha256": sha256,
-        "state_names": [n for s in streams.state for n in s.names],
-        "action_names": [n for s in streams.action for n in s.names],
-        "environment_names": [n for s in streams.environment for n in s.names],
-        "episodes": [{"session_episode": p.session.name, "task": p.session.task, "success": p.session.success,
-                      "segment": p.segment_index, "length": len(p.t_ns), "t0_ns": int(p.t_ns[0])} for p in pieces],
-        "interventions": interventions,
-        "cameras": cameras,
-        "counts": {t: c.as_dict() for t, c in streams.counts.items()},
-        "status": "partial" if (errors or recovered) else "ok",
-        "warnings": warnings,
-        "errors": errors,
-        "seconds": round(seconds, 3),
-    }
+    record = PartRecord(
+        source=source.name,
+        files=tuple(str(f) for f in source.files),
+        sha256=sha256,
+        state_names=tuple(n for s in streams.state for n in s.names),
+        action_names=tuple(n for s in streams.action for n in s.names),
+        environment_names=tuple(n for s in streams.environment for n in s.names),
+        episodes=tuple(PartEpisode(session_episode=p.session.name, task=p.session.task, success=p.session.success,
+                                   segment=p.segment_index, length=len(p.t_ns), t0_ns=int(p.t_ns[0]))
+                       for p in pieces),
+        interventions=tuple(interventions),
+        cameras=tuple(cameras),
+        counts={t: c.as_dict() for t, c in streams.counts.items()},
+        status="partial" if (errors or recovered) else "ok",
+        warnings=tuple(warnings),
+        errors=tuple(errors),
+        seconds=round(seconds, 3),
+    )
     tmp_json = part_dir / (PART_JSON + ".tmp")
-    tmp_json.write_text(json.dumps(record, indent=1))
+    tmp_json.write_text(record.to_json())
     os.replace(tmp_json, part_dir / PART_JSON)
     return record
 
 
-def load_part(part_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]] | None:
-    """A finished part (record, arrays), or None when the directory holds no complete part."""
+def load_part(part_dir: Path) -> tuple[PartRecord, dict[str, np.ndarray]] | None:
+    """A finished part (record, arrays), or None when the directory holds no complete part (or one that an
+    earlier version wrote: it is built again)."""
     if not (part_dir / PART_JSON).exists() or not (part_dir / PART_ARRAYS).exists():
         return None
-    record = json.loads((part_dir / PART_JSON).read_text())
+    try:
+        record = PartRecord.from_json((part_dir / PART_JSON).read_text())
+    except (TypeError, KeyError, ValueError):
+        return None
     with np.load(part_dir / PART_ARRAYS) as z:
         arrays = {k: z[k] for k in z.files}
     return record, arrays
 
 
-def build_part_safely(source: LogSource, sha: str, part_dir: Path, opts: IngestOptions) -> tuple[str, Any]:
+def build_part_safely(source: LogSource, sha: str, part_dir: Path, opts: IngestOptions
+                      ) -> tuple[Literal["ok"], PartRecord] | tuple[Literal["rejected"], str]:
     """build_part that never raises: ("ok", record) or ("rejected", message). Runs in worker processes,
     which import only this module (no lerobot, no torch), so they start in a fraction of a second."""
     try:

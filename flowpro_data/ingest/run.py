@@ -17,12 +17,13 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from flowpro_data import __version__
 from flowpro_data.console import get_logger, progress
 from flowpro_data.errors import DatasetError, UsageError
 from flowpro_data.ingest.part import IngestOptions, build_part_safely, load_part
+from flowpro_data.ingest.record import PartRecord
 from flowpro_data.ingest.source import LogSource, discover_logs
 from flowpro_data.keys import FLOWPRO_META_PATH, INFO_PATH
 from flowpro_data.recipe import H264_VIDEO, VIDEO_CODECS, Recipe, VideoSettings, inferred_recipe, load_recipe
@@ -197,7 +198,7 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
         name = sha[:16] + (f"-{repeat}" if repeat else "")
         todo.append((len(reports) - 1, source, sha, stage / "parts" / name))
 
-    results: dict[int, tuple[str, Any]] = {}
+    results: dict[int, tuple[Literal["ok"], PartRecord] | tuple[Literal["rejected"], str]] = {}
     pending = []
     for i, source, sha, part_dir in todo:
         loaded = load_part(part_dir)
@@ -218,19 +219,20 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
             results[i] = build_part_safely(source, sha, part_dir, opts)
 
     report = IngestReport(dataset=str(out), logs=reports)
-    ok_parts = []
+    ok_parts: list[tuple[int, Path, PartRecord]] = []
     for i, _source, _sha, part_dir in todo:
-        status, value = results[i]
+        result = results[i]
         rep = reports[i]
-        if status == "rejected":
-            rep.status, rep.errors = "rejected", [value]
+        if result[0] == "rejected":
+            rep.status, rep.errors = "rejected", [result[1]]
             continue
-        rep.status = value["status"]
-        rep.warnings += value["warnings"]
-        rep.errors += value["errors"]
-        rep.counts = value["counts"]
-        rep.seconds = value["seconds"]
-        ok_parts.append((i, part_dir, value))
+        record = result[1]
+        rep.status = record.status
+        rep.warnings += record.warnings
+        rep.errors += record.errors
+        rep.counts = record.counts
+        rep.seconds = record.seconds
+        ok_parts.append((i, part_dir, record))
 
     if ok_parts:
         _assemble(out, stage, ok_parts, reports, report, recipe, video, append, cfg)
@@ -241,7 +243,7 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
     return report
 
 
-def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path, dict[str, Any]]], reports: list[LogReport],
+def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path, PartRecord]], reports: list[LogReport],
               report: IngestReport, recipe: Recipe, video: VideoSettings, append: bool, cfg: IngestConfig) -> None:
     # lerobot (and torch) load here, not at import: spawned workers re-import the CLI module
     from flowpro_data.ingest.dataset_writer import DatasetAssembler, prepare_append_copy
@@ -265,7 +267,7 @@ def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path, dict[str, 
             rep.status, rep.errors = "rejected", [f"log does not fit the dataset's features: {why}"]
             continue
         added = assembler.add_part(record, arrays, part_dir)
-        rep.episodes, rep.frames, rep.interventions = added["episodes"], added["frames"], added["interventions"]
+        rep.episodes, rep.frames, rep.interventions = added.episodes, added.frames, added.interventions
         added_any = True
     if not added_any:
         shutil.rmtree(build, ignore_errors=True)
