@@ -21,10 +21,11 @@ from flowpro_data.errors import FlowproError
 from flowpro_data.ingest.run import IngestConfig, run_ingest
 from flowpro_data.sim.cli import main as sim_main
 from flowpro_data.train.loop import LoopConfig
+from flowpro_data.train.trainer import TrainConfig
 
-DEMO_TRAINING = LoopConfig(out=Path("demo_out/train"), method="rpro", rounds=1, expert_episodes=40,
-                           rollout_episodes=10, eval_episodes=20, sft_steps=3000, round_steps=500, batch_size=128,
-                           stride=2)
+DEMO_TRAINING = LoopConfig(out=Path("demo_out/train"), rounds=1, expert_episodes=40, rollout_episodes=10,
+                           eval_episodes=20, sft_steps=3000, stride=2,
+                           train=TrainConfig(method="rpro", steps=500, batch_size=128))
 """The training part of the demo: a small version of the ablation's protocol (bench/train/ablation.py)."""
 
 

@@ -2,7 +2,8 @@
 
 Every error a user can cause derives from :class:`FlowproError`; its message names what was
 expected and what was found (the file, the topic, the valid choices). The CLIs print the message
-and exit with a status code instead of a traceback.
+and exit with the error's ``exit_status`` instead of a traceback (``cli_config.run_cli``); config
+checks raise :class:`UsageError`. Any other exception is a bug, and is left to show its traceback.
 """
 
 from __future__ import annotations
@@ -10,6 +11,9 @@ from __future__ import annotations
 
 class FlowproError(Exception):
     """Base class of every error flowpro-data raises on purpose."""
+
+    exit_status: int = 2
+    """The exit status of a command that stops on this error."""
 
 
 class UsageError(FlowproError):
@@ -55,3 +59,20 @@ class JointNameError(LogError):
 
 class DatasetError(FlowproError):
     """An output or input dataset is missing, exists when it must not, or is inconsistent."""
+
+
+class NoInterventionsError(DatasetError):
+    """A dataset holds no interventions, so no preference pairs can be built from it (a training round
+    whose operator never intervened trains on earlier rounds and the SFT data instead)."""
+
+
+class CheckpointError(DatasetError):
+    """A policy checkpoint or training state is missing, truncated, edited or asks for impossible sizes."""
+
+
+class TrainingDivergedError(FlowproError):
+    """The loss or the gradients became NaN/inf; the policy holds the last good weights."""
+
+
+class FpoDivergedError(TrainingDivergedError):
+    """FPO/PPO online: the loss or the gradients became NaN or infinite."""

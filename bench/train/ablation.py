@@ -35,8 +35,9 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from flowpro_data.train.loop import LoopConfig, round_dir  # noqa: E402
-from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS  # noqa: E402
+from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS, LossWeights  # noqa: E402
 from flowpro_data.train.stats import cmh_one_sided  # noqa: E402
+from flowpro_data.train.trainer import TrainConfig  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -103,11 +104,15 @@ def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     t0 = time.perf_counter()
     common = {"expert_episodes": a.expert_episodes, "rollout_episodes": a.rollout_episodes,
-              "eval_episodes": a.eval_episodes, "sft_steps": a.sft_steps, "round_steps": a.round_steps,
-              "batch_size": a.batch_size, "stride": a.stride, "workers": 1}
+              "eval_episodes": a.eval_episodes, "sft_steps": a.sft_steps, "stride": a.stride, "workers": 1}
+
+    def training(method: str, beta: float | None = None) -> TrainConfig:
+        weights = LossWeights() if beta is None else LossWeights(beta=beta)
+        return TrainConfig(method=method, steps=a.round_steps, batch_size=a.batch_size, weights=weights)
+
     seeds = (a.validation_seed, *a.seeds)
     print(f"[1/3] round 0 (SFT) for seeds {', '.join(map(str, seeds))}")
-    bases = _parallel([LoopConfig(out=a.out / f"seed-{s}" / "base", method="sft", rounds=0, seed=s, **common)
+    bases = _parallel([LoopConfig(out=a.out / f"seed-{s}" / "base", train=training("sft"), rounds=0, seed=s, **common)
                        for s in seeds], a.jobs)
     base_of = {s: a.out / f"seed-{s}" / "base" for s in seeds}
 
@@ -118,22 +123,22 @@ def main(argv: list[str] | None = None) -> int:
     sweep_methods = [m for m in a.methods if m in PREFERENCE_METHODS]
     print(f"[2/3] beta sweep on validation seed {a.validation_seed}: {', '.join(sweep_methods)} x "
           f"beta {', '.join(map(str, a.betas))}")
-    sweep_cfgs = [from_base(a.validation_seed, out=a.out / "sweep" / f"{m}-beta{b:g}", method=m, beta=b,
+    sweep_cfgs = [from_base(a.validation_seed, out=a.out / "sweep" / f"{m}-beta{b:g}", train=training(m, b),
                             rounds=a.sweep_rounds) for m in sweep_methods for b in a.betas]
     sweep = _parallel(sweep_cfgs, a.jobs)
     sweep_table: dict[str, dict[str, tuple[int, int]]] = {}
     for cfg, res in zip(sweep_cfgs, sweep, strict=True):
-        sweep_table.setdefault(cfg.method, {})[f"{cfg.beta:g}"] = _score(res["records"][-1])
+        sweep_table.setdefault(cfg.method, {})[f"{cfg.train.weights.beta:g}"] = _score(res["records"][-1])
     chosen = {m: float(max(sorted(t, key=float), key=lambda b, t=t: sum(t[b]))) for m, t in sweep_table.items()}
     print("      chosen beta: " + ", ".join(f"{m} {b:g}" for m, b in chosen.items()))
     print(f"[3/3] {len(a.methods)} methods x seeds {', '.join(map(str, a.seeds))} x {a.rounds} rounds")
-    main_cfgs = [from_base(s, out=a.out / f"seed-{s}" / m, method=m, rounds=a.rounds,
-                           **({"beta": chosen[m]} if m in chosen else {})) for s in a.seeds for m in a.methods]
+    main_cfgs = [from_base(s, out=a.out / f"seed-{s}" / m, train=training(m, chosen.get(m)), rounds=a.rounds)
+                 for s in a.seeds for m in a.methods]
     runs = _parallel(main_cfgs, a.jobs)
     results = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(a).items()},
                "sweep": sweep_table, "chosen_beta": chosen,
                "base": {str(s): r["records"][0]["evals"] for s, r in zip(seeds, bases, strict=True)},
-               "runs": [{"seed": c.seed, "method": c.method, "beta": c.beta, **r}
+               "runs": [{"seed": c.seed, "method": c.method, "beta": c.train.weights.beta, **r}
                         for c, r in zip(main_cfgs, runs, strict=True)],
                "seconds": time.perf_counter() - t0}
     a.out.mkdir(parents=True, exist_ok=True)

@@ -1,26 +1,26 @@
 """flowpro-fpo: online refinement of a flow-matching policy with FPO, or a Gaussian PPO baseline.
 
-Every setting is a field of ``HarnessArgs``, ``FpoArgs`` or ``PpoArgs`` (the help text is the field's
-docstring); ``PRESETS`` holds the per-environment defaults, and options given on the command line win.
+Every setting is a field of ``RunConfig`` and its nested ``HarnessArgs``, ``FpoArgs`` and ``PpoArgs``
+(the parser is generated from them by ``cli_config``; the help text is the field's docstring);
+``PRESETS`` holds the per-environment defaults, and options given on the command line win.
 ``run(RunConfig)`` is the same thing as a function (the benchmark calls it).
 """
 
 from __future__ import annotations
 
 import argparse
-import ast
-import inspect
-import itertools
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+from flowpro_data.cli_config import ConfigParser, merge, option, run_cli
 from flowpro_data.console import get_logger, progress, setup_logging
-from flowpro_data.errors import DatasetError, FlowproError, UsageError
-from flowpro_data.fpo.fpo import RATIOS, FpoArgs
+from flowpro_data.errors import DatasetError, UsageError
+from flowpro_data.fpo.fpo import FpoArgs
 from flowpro_data.fpo.harness import HarnessArgs, Trainer, evaluate, make_vector_env
 from flowpro_data.fpo.ppo import PpoArgs
 
@@ -58,27 +58,45 @@ Writes OUT/metrics.jsonl, OUT/checkpoints/step-N/, OUT/final/ and OUT/returns.pn
 """
 
 
+SECTION = {"prefix": "", "show_default": False, "negatable": True}
+"""The algorithm sections are flattened (``--lr``, ``--n-samples``) and their defaults come from the preset."""
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """One flowpro-fpo run."""
 
-    env: str
-    algo: str = "fpo"
-    init: Path | None = None
-    out: Path = Path("out/fpo")
-    harness: HarnessArgs = field(default_factory=HarnessArgs)
-    fpo: FpoArgs = field(default_factory=FpoArgs)
-    ppo: PpoArgs = field(default_factory=PpoArgs)
-    eval_every: int = 10
-    """Evaluate every this many iterations (and after the last); 0 evaluates only at the end."""
-    eval_episodes: int = 50
+    env: str = option(metavar="ENV")
+    """gridworld | sim | gym:ID (e.g. gym:Pendulum-v1)."""
+    algo: Literal["fpo", "ppo"] = "fpo"
+    """FPO (flow policy) or Gaussian PPO."""
+    init: Path | None = option(None, metavar="CKPT")
+    """Start FPO from a flowpro checkpoint (flowpro-train)."""
+    out: Path = option(Path("out/fpo"), metavar="DIR", show_default=False)
+    """Output directory (default out/fpo/ENV-ALGO-seedS)."""
+    harness: HarnessArgs = option(default_factory=HarnessArgs, group="harness", **SECTION)
+    fpo: FpoArgs = option(default_factory=FpoArgs, group="fpo", **SECTION)
+    ppo: PpoArgs = option(default_factory=PpoArgs, group="ppo", **SECTION)
+    eval_every: int = option(10, metavar="K")
+    """Evaluate every K iterations (and after the last); 0 evaluates only at the end."""
+    eval_episodes: int = option(50, metavar="N")
+    """Episodes per evaluation."""
     eval_deterministic: bool = False
-    """Evaluate the policy's mean / zero-noise action instead of sampling it."""
-    save_every: int = 0
-    """Checkpoint every this many iterations (0: only the final one)."""
+    """Evaluate the mean (PPO) / zero-noise (FPO) action instead of sampling it."""
+    save_every: int = option(0, metavar="K")
+    """Checkpoint every K iterations (0: only the final one)."""
+    sim_time_limit_s: float | None = option(None, metavar="S")
+    """sim: episode time limit in simulated seconds (default 25)."""
     overwrite: bool = False
+    """Replace an existing run in --out."""
     threads: int = 1
-    quiet: bool = False
+    """Torch CPU threads (1: the networks are tiny)."""
+    quiet: bool = option(False, flags=("-q", "--quiet"))
+    """Print only errors."""
+
+    def __post_init__(self) -> None:
+        if self.sim_time_limit_s is not None and self.env != "sim":
+            raise UsageError("--sim-time-limit-s applies to --env sim only")
 
 
 @dataclass(frozen=True)
@@ -99,80 +117,30 @@ class RunSummary:
                 f"plot {self.out / 'returns.png'}")
 
 
-def field_docs(cls: type) -> dict[str, str]:
-    """The docstrings under a dataclass's fields (the string literal that follows each annotation)."""
-    tree = ast.parse(inspect.getsource(cls))
-    body = tree.body[0].body  # type: ignore[attr-defined]
-    docs: dict[str, str] = {}
-    for node, nxt in itertools.pairwise(body):
-        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
-            docs[node.target.id] = " ".join(nxt.value.value.split())
-    return docs
+GROUP_TITLES = {title: f"{title} settings (defaults: the preset of --env, then {cls.__name__})"
+                for title, cls in (("harness", HarnessArgs), ("fpo", FpoArgs), ("ppo", PpoArgs))}
 
 
-SECTIONS = (("harness", HarnessArgs), ("fpo", FpoArgs), ("ppo", PpoArgs))
+def config_parser() -> ConfigParser[RunConfig]:
+    return ConfigParser(RunConfig, prog="flowpro-fpo", description=DESCRIPTION, group_titles=GROUP_TITLES)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flowpro-fpo", description=DESCRIPTION,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", required=True, help="gridworld | sim | gym:ID (e.g. gym:Pendulum-v1)")
-    p.add_argument("--algo", default="fpo", choices=("fpo", "ppo"), help="FPO (flow policy) or Gaussian PPO")
-    p.add_argument("--init", type=Path, metavar="CKPT", help="start FPO from a flowpro checkpoint (flowpro-train)")
-    p.add_argument("--out", type=Path, metavar="DIR", help="output directory (default out/fpo/ENV-ALGO-seedS)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
-    p.add_argument("--eval-every", type=int, default=10, metavar="K",
-                   help="evaluate every K iterations (0: at the end only)")
-    p.add_argument("--eval-episodes", type=int, default=50, metavar="N", help="episodes per evaluation (default 50)")
-    p.add_argument("--eval-deterministic", action="store_true",
-                   help="evaluate the mean (PPO) / zero-noise (FPO) action instead of sampling")
-    p.add_argument("--save-every", type=int, default=0, metavar="K", help="checkpoint every K iterations")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the networks are tiny)")
-    p.add_argument("--sim-time-limit-s", type=float, metavar="S", help="sim: episode time limit (default 25 s)")
-    p.add_argument("-q", "--quiet", action="store_true")
-    seen: set[str] = set()
-    shared = {f.name for f in fields(FpoArgs)} & {f.name for f in fields(PpoArgs)}
-    for title, cls in SECTIONS:
-        group = p.add_argument_group(f"{title} settings (defaults: the preset of --env, then {cls.__name__})")
-        docs = field_docs(cls)
-        for f in fields(cls):
-            if f.name in seen:
-                continue
-            seen.add(f.name)
-            flag = "--" + f.name.replace("_", "-")
-            default = f.default
-            doc = docs.get(f.name, "") + (" (Sets the PPO network's too.)" if f.name in shared else "")
-            if isinstance(default, bool):
-                group.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=doc)
-            elif f.name == "ratio":
-                group.add_argument(flag, dest=f.name, choices=RATIOS, default=None, help=doc)
-            else:
-                group.add_argument(flag, dest=f.name, type=type(default), default=None, help=doc)
-    return p
+    return config_parser().parser
 
 
-def config_from_args(args: argparse.Namespace) -> RunConfig:
+def parse_config(argv: Sequence[str] | None = None) -> RunConfig:
     """Dataclass defaults, then the --env preset, then the command line."""
     from flowpro_data.fpo.envs import parse_env
 
-    spec = parse_env(args.env)
-    preset = PRESETS[spec.kind]
-    given = {k: v for k, v in vars(args).items() if v is not None}
-    sections = {}
-    try:
-        for title, cls in SECTIONS:
-            names = {f.name for f in fields(cls)}
-            values = {**preset[title], **{k: v for k, v in given.items() if k in names}}
-            sections[title] = cls(**values)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from exc
-    harness = sections["harness"]
-    out = args.out or Path("out/fpo") / f"{spec.label}-{args.algo}-seed{harness.seed}"
-    return RunConfig(env=args.env, algo=args.algo, init=args.init, out=out, harness=harness, fpo=sections["fpo"],
-                     ppo=sections["ppo"], eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                     eval_deterministic=args.eval_deterministic, save_every=args.save_every,
-                     overwrite=args.overwrite, threads=args.threads, quiet=args.quiet)
+    cp = config_parser()
+    given = cp.given(cp.parser.parse_args(argv))
+    spec = parse_env(given["env"])
+    values = merge(PRESETS[spec.kind], given)
+    if "out" not in values:
+        seed = values.get("harness", {}).get("seed", HarnessArgs().seed)
+        values["out"] = Path("out/fpo") / f"{spec.label}-{values.get('algo', 'fpo')}-seed{seed}"
+    return cp.build(values)
 
 
 def _prepare_out(cfg: RunConfig) -> None:
@@ -200,6 +168,8 @@ def run(cfg: RunConfig, env_options: dict[str, Any] | None = None) -> RunSummary
         if cfg.init is None or cfg.algo != "fpo":
             raise UsageError("--env sim fine-tunes a flowpro-train checkpoint: use --algo fpo --init CKPT")
         spec = spec.with_options(**sim_env_options(load_init_policy(cfg.init)), gamma=h.gamma)
+    if cfg.sim_time_limit_s is not None:
+        env_options = {**(env_options or {}), "time_limit_s": cfg.sim_time_limit_s}
     if env_options:
         spec = spec.with_options(**env_options)
     env_fn = spec.factory()
@@ -261,20 +231,15 @@ def run(cfg: RunConfig, env_options: dict[str, Any] | None = None) -> RunSummary
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(quiet=args.quiet)
-    try:
-        cfg = config_from_args(args)
-        env_options = {"time_limit_s": args.sim_time_limit_s} if args.sim_time_limit_s is not None else None
-        if env_options and args.env != "sim":
-            raise UsageError("--sim-time-limit-s applies to --env sim only")
-        summary = run(cfg, env_options)
-    except FlowproError as exc:
-        print(f"flowpro-fpo: error: {exc}", file=sys.stderr)
-        return 2
-    if not args.quiet:
-        print(summary.text())
-    return 0
+    def body() -> int:
+        cfg = parse_config(argv)
+        setup_logging(quiet=cfg.quiet)
+        summary = run(cfg)
+        if not cfg.quiet:
+            print(summary.text())
+        return 0
+
+    return run_cli("flowpro-fpo", body)
 
 
 if __name__ == "__main__":

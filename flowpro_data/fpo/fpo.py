@@ -32,15 +32,17 @@ import copy
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import torch
 from torch import Tensor, nn
 
+from flowpro_data.errors import UsageError
 from flowpro_data.train.checkpoint import save_checkpoint
 from flowpro_data.train.policy import FlowPolicy
 
-RATIOS = ("mean", "per_sample")
+Ratio = Literal["mean", "per_sample"]
+RATIOS: tuple[str, ...] = get_args(Ratio)
 
 
 @dataclass(frozen=True)
@@ -49,7 +51,7 @@ class FpoArgs:
 
     n_samples: int = 50
     """N, (t, eps) draws stored per action (GridWorld reference 50; MuJoCo Playground 8; FPO++ 16)."""
-    ratio: str = "mean"
+    ratio: Ratio = "mean"
     """'mean': average the clamped loss differences over N, then exp (GridWorld reference);
     'per_sample': one capped ratio per draw (FPO++)."""
     diff_clamp: float = 3.0
@@ -84,7 +86,7 @@ class FpoArgs:
         if not 0.0 <= self.ema_decay < 1.0:
             problems.append(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if problems:
-            raise ValueError("FpoArgs: " + "; ".join(problems))
+            raise UsageError("FpoArgs: " + "; ".join(problems))
 
 
 def fpo_ratio_mean(l_old: Tensor, l_new: Tensor, diff_clamp: float, log_ratio_clamp: float) -> Tensor:

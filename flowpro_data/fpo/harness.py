@@ -25,14 +25,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from flowpro_data.errors import FlowproError
+from flowpro_data.errors import FpoDivergedError, UsageError
 from flowpro_data.fpo.buffer import RolloutBuffer, compute_gae
 from flowpro_data.fpo.networks import Critic
 from flowpro_data.fpo.surrogate import clipped_surrogate_loss, ratio_stats, value_loss
-
-
-class FpoDivergedError(FlowproError):
-    """The loss or the gradients became NaN or infinite."""
 
 
 class Agent(Protocol):
@@ -127,7 +123,7 @@ class HarnessArgs:
         if self.vf_coef < 0:
             problems.append(f"vf_coef must be >= 0, got {self.vf_coef}")
         if problems:
-            raise ValueError("HarnessArgs: " + "; ".join(problems))
+            raise UsageError("HarnessArgs: " + "; ".join(problems))
 
     @property
     def batch_size(self) -> int:

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Normal
 
+from flowpro_data.errors import UsageError
 from flowpro_data.fpo.networks import mlp
 
 
@@ -39,7 +40,7 @@ class PpoArgs:
         if not self.init_std > 0:
             problems.append(f"init_std must be > 0, got {self.init_std}")
         if problems:
-            raise ValueError("PpoArgs: " + "; ".join(problems))
+            raise UsageError("PpoArgs: " + "; ".join(problems))
 
 
 class GaussianActor(nn.Module):

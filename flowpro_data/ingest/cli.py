@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+from flowpro_data.cli_config import ConfigParser, option, project, run_cli
 from flowpro_data.console import setup_logging
-from flowpro_data.errors import FlowproError
 from flowpro_data.recipe import VIDEO_CODECS
 
 DESCRIPTION = """\
@@ -41,93 +43,113 @@ examples:
 """
 
 
+PROG = "flowpro-ingest"
+
+
+@dataclass(frozen=True, kw_only=True)
+class IngestArgs:
+    """Settings of flowpro-ingest; the command line is generated from these fields (their docstrings are the
+    help). The fields that ``IngestConfig`` / ``FromLerobotConfig`` share by name pass on to them."""
+
+    inputs: tuple[str, ...] = option((), positional=True, metavar="LOG_OR_DIR")
+    """.mcap files, directories, or ROS 2 bags."""
+    out: Path = option(metavar="DATASET")
+    """Dataset directory to write."""
+    recipe: str | None = option(None, metavar="R")
+    """Recipe name (e.g. sim_bimanual) or path to a .toml file."""
+    task: str | None = None
+    """Task string for logs without episode_start events."""
+    workers: int = option(1, metavar="N")
+    """Ingest N logs in parallel processes."""
+    append: bool = False
+    """Add the logs to an existing dataset."""
+    overwrite: bool = False
+    """Replace an existing dataset."""
+    force: bool = False
+    """Ingest logs even if their content is already in the dataset."""
+    codec: str | None = option(None, choices=VIDEO_CODECS)
+    """Video codec (default: the recipe's, lerobot's AV1 default); h264 is much faster to encode."""
+    report: Path | None = option(None, metavar="FILE")
+    """Write the JSON ingest report here (default: DATASET.ingest-report.json beside the dataset)."""
+    repo_id: str | None = None
+    """LeRobot repo_id stored in the metadata (default flowpro/<dataset name>)."""
+    from_lerobot: Path | None = option(None, metavar="SRC_DATASET")
+    """Import a LeRobot v3.0 dataset with DAgger or HIL-SERL intervention columns instead of logs."""
+    negative_seconds: float | None = option(None, metavar="S")
+    """With --from-lerobot: seconds of policy execution before each takeover that become tau_l (default: the
+    recipe's dataset.takeover_negative_s with --recipe, else 1)."""
+    verbose: int = option(0, flags=("-v", "--verbose"), count=True)
+    """More log output (-v: debug)."""
+    quiet: bool = option(False, flags=("-q", "--quiet"))
+    """Print only errors."""
+
+    @property
+    def report_path(self) -> Path:
+        return self.report or self.out.parent / f"{self.out.name}.ingest-report.json"
+
+
+def config_parser() -> ConfigParser[IngestArgs]:
+    return ConfigParser(IngestArgs, prog=PROG, description=DESCRIPTION, epilog=EPILOG)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flowpro-ingest", description=DESCRIPTION, epilog=EPILOG,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("inputs", nargs="*", metavar="LOG_OR_DIR", help=".mcap files, directories, or ROS 2 bags")
-    p.add_argument("--out", required=True, type=Path, metavar="DATASET", help="dataset directory to write")
-    p.add_argument("--recipe", metavar="R", help="recipe name (e.g. sim_bimanual) or path to a .toml file")
-    p.add_argument("--task", help="task string for logs without episode_start events")
-    p.add_argument("--workers", type=int, default=1, metavar="N", help="ingest N logs in parallel processes")
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--append", action="store_true", help="add the logs to an existing dataset")
-    mode.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
-    p.add_argument("--force", action="store_true", help="ingest logs even if their content is already in the dataset")
-    p.add_argument("--codec", choices=VIDEO_CODECS, help="video codec (default: the recipe's, lerobot's AV1 default); "
-                   "h264 is much faster to encode")
-    p.add_argument("--report", type=Path, metavar="FILE", help="write the JSON ingest report here "
-                   "(default: DATASET.ingest-report.json beside the dataset)")
-    p.add_argument("--repo-id", help="LeRobot repo_id stored in the metadata (default flowpro/<dataset name>)")
-    p.add_argument("--from-lerobot", type=Path, metavar="SRC_DATASET",
-                   help="import a LeRobot v3.0 dataset with DAgger or HIL-SERL intervention columns instead of logs")
-    p.add_argument("--negative-seconds", type=float, metavar="S",
-                   help="with --from-lerobot: seconds of policy execution before each takeover that become "
-                   "tau_l (default: the recipe's dataset.takeover_negative_s with --recipe, else 1)")
-    p.add_argument("-v", "--verbose", action="count", default=0)
-    p.add_argument("-q", "--quiet", action="store_true")
-    return p
+    return config_parser().parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    _check_mode(parser, args)
+    cp = config_parser()
+    given = cp.given(cp.parser.parse_args(argv))
+    _check_mode(cp.parser, given)
+    return run_cli(PROG, lambda: _run(cp.build(given)))
+
+
+def _run(args: IngestArgs) -> int:
     setup_logging(args.verbose, args.quiet)
-    report_path = args.report or args.out.parent / f"{args.out.name}.ingest-report.json"
     if args.from_lerobot is not None:
-        return _from_lerobot(args, report_path)
+        return _from_lerobot(args)
     from flowpro_data.ingest.run import IngestConfig, run_ingest  # heavy imports only once arguments parse
-    try:
-        cfg = IngestConfig(inputs=tuple(args.inputs), out=args.out, recipe=args.recipe, task=args.task,
-                           workers=args.workers, append=args.append, overwrite=args.overwrite, force=args.force,
-                           codec=args.codec, report=report_path, repo_id=args.repo_id)
-        report = run_ingest(cfg)
-    except FlowproError as exc:
-        print(f"flowpro-ingest: error: {exc}", file=sys.stderr)
-        return 2
+
+    report = run_ingest(project(args, IngestConfig, report=args.report_path))
     if not args.quiet:
         print(report.summary())
-        print(f"report: {report_path}")
+        print(f"report: {args.report_path}")
     return report.exit_code
 
 
-LOG_ONLY_OPTIONS = ("task", "append", "force", "codec")
+LOG_ONLY_OPTIONS = ("task", "append", "force", "codec", "workers")
 
 
-def _check_mode(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """Logs or --from-lerobot, not both; options of one mode are refused in the other (exit status 2)."""
-    if args.from_lerobot is None:
-        if not args.inputs:
+def _check_mode(parser: argparse.ArgumentParser, given: dict[str, Any]) -> None:
+    """Logs or --from-lerobot, not both; options of one mode are refused in the other (argparse's exit
+    status 2 with the usage line)."""
+    if given.get("append") and given.get("overwrite"):
+        parser.error("argument --overwrite: not allowed with argument --append")
+    if given.get("from_lerobot") is None:
+        if not given.get("inputs"):
             parser.error("the following arguments are required: LOG_OR_DIR (or --from-lerobot SRC_DATASET)")
-        if args.negative_seconds is not None:
+        if given.get("negative_seconds") is not None:
             parser.error("--negative-seconds applies to --from-lerobot only")
         return
-    if args.inputs:
-        parser.error(f"--from-lerobot takes no logs, got {' '.join(args.inputs)}")
-    given = [f"--{o}" for o in LOG_ONLY_OPTIONS if getattr(args, o) not in (None, False)]
-    if args.workers != 1:
-        given.append("--workers")
-    if given:
-        parser.error(f"{', '.join(given)} cannot be used with --from-lerobot (they apply to logs)")
+    if given.get("inputs"):
+        parser.error(f"--from-lerobot takes no logs, got {' '.join(given['inputs'])}")
+    used = [f"--{o}" for o in LOG_ONLY_OPTIONS if given.get(o) not in (None, False)]
+    if used:
+        parser.error(f"{', '.join(used)} cannot be used with --from-lerobot (they apply to logs)")
 
 
-def _from_lerobot(args: argparse.Namespace, report_path: Path) -> int:
+def _from_lerobot(args: IngestArgs) -> int:
     from flowpro_data.ingest.from_lerobot import DEFAULT_NEGATIVE_SECONDS, FromLerobotConfig, run_from_lerobot
     from flowpro_data.recipe import load_recipe
 
-    try:
-        negative_s = args.negative_seconds
-        if negative_s is None:
-            negative_s = load_recipe(args.recipe).takeover_negative_s if args.recipe else DEFAULT_NEGATIVE_SECONDS
-        cfg = FromLerobotConfig(source=args.from_lerobot, out=args.out, overwrite=args.overwrite,
-                                negative_seconds=negative_s, repo_id=args.repo_id, report=report_path)
-        report = run_from_lerobot(cfg)
-    except FlowproError as exc:
-        print(f"flowpro-ingest: error: {exc}", file=sys.stderr)
-        return 2
+    assert args.from_lerobot is not None
+    negative_s = args.negative_seconds
+    if negative_s is None:
+        negative_s = load_recipe(args.recipe).takeover_negative_s if args.recipe else DEFAULT_NEGATIVE_SECONDS
+    report = run_from_lerobot(project(args, FromLerobotConfig, source=args.from_lerobot,
+                                      negative_seconds=negative_s, report=args.report_path))
     if not args.quiet:
         print(report.summary())
-        print(f"report: {report_path}")
+        print(f"report: {args.report_path}")
     return report.exit_code
 
 

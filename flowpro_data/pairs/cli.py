@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
+from flowpro_data.cli_config import ConfigParser, option, project, run_cli
 from flowpro_data.console import setup_logging
-from flowpro_data.errors import FlowproError
 
 DESCRIPTION = """\
 Build the training tuples of round K from a dataset written by flowpro-ingest (contract 3).
@@ -21,38 +22,55 @@ over arms, with the weights from the recipe's [alignment] table.
 """
 
 
+PROG = "flowpro-build-pairs"
+
+
+@dataclass(frozen=True, kw_only=True)
+class BuildPairsArgs:
+    """Settings of flowpro-build-pairs (the command line is generated from them); they pass on to
+    ``BuildConfig`` by name."""
+
+    dataset: Path = option(positional=True, metavar="DATASET")
+    """Dataset written by flowpro-ingest."""
+    round: int = option(metavar="K")
+    """Round number (>= 1)."""
+    sft: Path | None = option(None, metavar="SFT_DATASET")
+    """Demonstrations to add as identical tuples."""
+    stride: int = option(1, metavar="S")
+    """Use every S-th state."""
+    recipe: str = "sim_bimanual"
+    """Recipe with the robot's kinematics."""
+    horizon: int | None = option(None, metavar="H")
+    """Chunk length in frames (default: the recipe's)."""
+    overwrite: bool = False
+    """Rebuild a round that exists."""
+    workers: int = option(2, metavar="N")
+    """Parallel processes."""
+    quiet: bool = option(False, flags=("-q", "--quiet"))
+    """Print only errors."""
+
+
+def config_parser() -> ConfigParser[BuildPairsArgs]:
+    return ConfigParser(BuildPairsArgs, prog=PROG, description=DESCRIPTION)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flowpro-build-pairs", description=DESCRIPTION,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset written by flowpro-ingest")
-    p.add_argument("--round", type=int, required=True, metavar="K", help="round number (>= 1)")
-    p.add_argument("--sft", type=Path, metavar="SFT_DATASET", help="demonstrations to add as identical tuples")
-    p.add_argument("--stride", type=int, default=1, metavar="S", help="use every S-th state (default 1)")
-    p.add_argument("--recipe", default="sim_bimanual", help="recipe with the robot's kinematics (default sim_bimanual)")
-    p.add_argument("--horizon", type=int, metavar="H", help="chunk length in frames (default: the recipe's)")
-    p.add_argument("--overwrite", action="store_true", help="rebuild a round that exists")
-    p.add_argument("--workers", type=int, default=2, metavar="N", help="parallel processes (default 2)")
-    p.add_argument("-q", "--quiet", action="store_true")
-    return p
+    return config_parser().parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(quiet=args.quiet)
-    from flowpro_data.pairs.build import BuildConfig, build_pairs
-    from flowpro_data.recipe import load_recipe
+    def body() -> int:
+        args, _ = config_parser().parse(argv)
+        setup_logging(quiet=args.quiet)
+        from flowpro_data.pairs.build import BuildConfig, build_pairs
+        from flowpro_data.recipe import load_recipe
 
-    try:
-        cfg = BuildConfig(dataset=args.dataset, round=args.round, recipe=load_recipe(args.recipe), sft=args.sft,
-                          stride=args.stride, horizon=args.horizon, overwrite=args.overwrite,
-                          workers=args.workers)
-        summary = build_pairs(cfg)
-    except FlowproError as exc:
-        print(f"flowpro-build-pairs: error: {exc}", file=sys.stderr)
-        return 2
-    if not args.quiet:
-        print(summary.text())
-    return 0
+        summary = build_pairs(project(args, BuildConfig, recipe=load_recipe(args.recipe)))
+        if not args.quiet:
+            print(summary.text())
+        return 0
+
+    return run_cli(PROG, body)
 
 
 if __name__ == "__main__":

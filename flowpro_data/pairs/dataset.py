@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from flowpro_data.errors import DatasetError
+from flowpro_data.errors import DatasetError, NoInterventionsError
 from flowpro_data.keys import ACTION, INTERVENTION_INDEX, INTERVENTIONS_PATH, OBS_STATE, PHASE
 
 FRAME_COLUMNS = ("episode_index", "frame_index", OBS_STATE, ACTION, PHASE, INTERVENTION_INDEX)
@@ -99,6 +99,6 @@ def read_interventions(root: Path) -> pa.Table:
         raise DatasetError(f"{root} was not ingested by flowpro-ingest: {INTERVENTIONS_PATH} is missing")
     table = pq.read_table(path)
     if table.num_rows == 0:
-        raise DatasetError(f"{root} has no interventions ({INTERVENTIONS_PATH} is empty): preference pairs need "
-                           "rollouts with operator corrections; plain demonstrations go in with --sft")
+        raise NoInterventionsError(f"{root} has no interventions ({INTERVENTIONS_PATH} is empty): preference pairs "
+                                   "need rollouts with operator corrections; plain demonstrations go in with --sft")
     return table

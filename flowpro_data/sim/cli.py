@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from flowpro_data import profile
+from flowpro_data.cli_config import Cli, ConfigParser, option, parse_size, run_cli
 from flowpro_data.console import get_logger, progress, setup_logging
-from flowpro_data.errors import FlowproError, UsageError
-from flowpro_data.recipe import DEFAULT_RECIPE
+from flowpro_data.errors import UsageError
 from flowpro_data.sim.render import CAMERAS, MAX_RESOLUTION
 from flowpro_data.sim.session import SessionSummary, SimConfig, record_session
 
@@ -28,11 +26,7 @@ def session_seed(seed: int, session: int) -> int:
 
 def parse_resolution(text: str) -> tuple[int, int]:
     """'240x320' -> (240, 320): height x width in pixels."""
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise UsageError(f"--resolution: expected HEIGHTxWIDTH such as 240x320, found {text!r}") from None
-    return h, w
+    return parse_size(text)
 
 
 def parse_cameras(text: str) -> tuple[str, ...]:
@@ -42,48 +36,65 @@ def parse_cameras(text: str) -> tuple[str, ...]:
     return tuple(c.strip() for c in text.split(",") if c.strip())
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=PROG,
-        description="Record sessions of the built-in bimanual SO-101 simulator (pick the cube, place it in "
-                    "the bin) as flowpro-log/1 MCAP files: joint states at 200 Hz, actions at 50 Hz, JPEG "
-                    "cameras at 30 Hz and intervention/rollback events. The same --seed gives byte-identical "
-                    "files.",
+def _sessions() -> SimConfig:
+    return SimConfig(episodes=3)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimRecordArgs:
+    """Settings of flowpro-sim-record (the command line is generated from them): the output, the number of
+    sessions and ``session``, the settings every session is recorded with (its seed derived per session)."""
+
+    out: Path
+    """Output directory; writes session-000.mcap, ..."""
+    sessions: int = 1
+    """Number of session files."""
+    seed: int = 0
+    """Base seed; each session gets its own derived seed."""
+    session: SimConfig = option(default_factory=_sessions, prefix="")
+    force: bool = False
+    """Overwrite existing session files."""
+    quiet: bool = option(False, flags=("-q", "--quiet"))
+    """Print only errors."""
+
+    def __post_init__(self) -> None:
+        if self.sessions < 1:
+            raise UsageError(f"--sessions must be at least 1, found {self.sessions}")
+
+
+SESSION_FLAGS = {
+    "session.cameras": Cli(parse=parse_cameras, metavar="LIST", help=f"Comma-separated subset of {','.join(CAMERAS)}, "
+                           "or 'none' (default: all three)."),
+    "session.resolution": Cli(parse=parse_resolution, metavar="HxW",
+                              help=f"Image HEIGHTxWIDTH, at most {MAX_RESOLUTION[0]}x{MAX_RESOLUTION[1]} "
+                                   "(default 240x320)."),
+    "session.time_limit_s": Cli(flags=("--time-limit",), metavar="S",
+                                help="Episode time limit in seconds: an episode the policy has not solved by "
+                                     "then ends as a failure."),
+    "session.recipe": Cli(metavar="R", help="Recipe name or TOML file with two SO-101-like arms."),
+    "session.jpeg_quality": Cli(metavar="Q", help="JPEG quality of the camera images (1-100)."),
+    "session.operator": Cli(hidden=True),
+}
+
+
+def config_parser() -> ConfigParser[SimRecordArgs]:
+    return ConfigParser(SimRecordArgs, prog=PROG, overrides=SESSION_FLAGS, description=(
+        "Record sessions of the built-in bimanual SO-101 simulator (pick the cube, place it in the bin) as "
+        "flowpro-log/1 MCAP files: joint states at 200 Hz, actions at 50 Hz, JPEG cameras at 30 Hz and "
+        "intervention/rollback events. The same --seed gives byte-identical files."),
         epilog="Example: flowpro-sim-record --out logs --sessions 2 --episodes 5 --mode rollout --seed 1")
-    p.add_argument("--out", required=True, type=Path, help="output directory; writes session-000.mcap, ...")
-    p.add_argument("--sessions", type=int, default=1, help="number of session files (default 1)")
-    p.add_argument("--episodes", type=int, default=3, help="episodes per session (default 3)")
-    p.add_argument("--mode", choices=("rollout", "expert"), default="rollout",
-                   help="rollout: the scripted base policy acts and the scripted operator intervenes, rewinds "
-                        "and corrects; expert: the operator demonstrates whole episodes (default rollout)")
-    p.add_argument("--ood", action="store_true",
-                   help="draw cube placements from the wider out-of-distribution range")
-    p.add_argument("--seed", type=int, default=0, help="base seed; each session gets its own derived seed")
-    p.add_argument("--encoding", choices=profile.ENCODINGS, default="cdr",
-                   help="message encoding: cdr (ROS 2) or json (default cdr)")
-    p.add_argument("--cameras", default=",".join(CAMERAS),
-                   help=f"comma-separated subset of {','.join(CAMERAS)}, or 'none' (default: all three)")
-    p.add_argument("--resolution", default="240x320",
-                   help=f"image HEIGHTxWIDTH, at most {MAX_RESOLUTION[0]}x{MAX_RESOLUTION[1]} (default 240x320)")
-    p.add_argument("--time-limit", type=float, default=25.0, help="episode time limit in seconds (default 25)")
-    p.add_argument("--recipe", default=DEFAULT_RECIPE,
-                   help=f"recipe name or TOML file with two SO-101-like arms (default {DEFAULT_RECIPE})")
-    p.add_argument("--force", action="store_true", help="overwrite existing session files")
-    p.add_argument("-q", "--quiet", action="store_true", help="print only errors")
-    return p
 
 
-def run(args: argparse.Namespace) -> list[SessionSummary]:
-    """Record the sessions an argument namespace asks for; returns their summaries."""
-    if args.sessions < 1:
-        raise UsageError(f"--sessions must be at least 1, found {args.sessions}")
-    out: Path = args.out
+def build_parser() -> argparse.ArgumentParser:
+    return config_parser().parser
+
+
+def run(args: SimRecordArgs) -> list[SessionSummary]:
+    """Record the sessions ``args`` asks for; returns their summaries."""
+    out = args.out
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a directory")
-    base = SimConfig(seed=0, episodes=args.episodes, mode=args.mode, ood=args.ood,
-                     cameras=parse_cameras(args.cameras), resolution=parse_resolution(args.resolution),
-                     encoding=args.encoding, time_limit_s=args.time_limit, recipe=args.recipe)
-    base.load_recipe()  # fail early on a bad recipe
+    args.session.load_recipe()  # fail early on a bad recipe
     paths = [out / f"session-{k:03d}.mcap" for k in range(args.sessions)]
     existing = [p.name for p in paths if p.exists()]
     if existing and not args.force:
@@ -91,7 +102,7 @@ def run(args: argparse.Namespace) -> list[SessionSummary]:
     out.mkdir(parents=True, exist_ok=True)
     summaries = []
     for k, path in progress(list(enumerate(paths)), desc="sessions", unit="session"):
-        cfg = replace(base, seed=session_seed(args.seed, k))
+        cfg = replace(args.session, seed=session_seed(args.seed, k))
         summary = record_session(path, cfg)
         log.info(summary.line())
         summaries.append(summary)
@@ -100,22 +111,20 @@ def run(args: argparse.Namespace) -> list[SessionSummary]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point; returns the exit status (0 ok, 2 bad input)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    setup_logging(quiet=args.quiet)
-    try:
+    def body() -> int:
+        args, _ = config_parser().parse(argv)
+        setup_logging(quiet=args.quiet)
         summaries = run(args)
-    except FlowproError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    if not args.quiet:
-        episodes = sum(s.episodes for s in summaries)
-        successes = sum(s.successes for s in summaries)
-        interventions = sum(s.interventions for s in summaries)
-        simulated = sum(sum(s.durations_s) for s in summaries)
-        print(f"wrote {len(summaries)} session(s) to {args.out}: {episodes} episode(s), {successes} success(es), "
-              f"{interventions} intervention(s), {simulated:.1f} s simulated")
-    return 0
+        if not args.quiet:
+            episodes = sum(s.episodes for s in summaries)
+            successes = sum(s.successes for s in summaries)
+            interventions = sum(s.interventions for s in summaries)
+            simulated = sum(sum(s.durations_s) for s in summaries)
+            print(f"wrote {len(summaries)} session(s) to {args.out}: {episodes} episode(s), {successes} "
+                  f"success(es), {interventions} intervention(s), {simulated:.1f} s simulated")
+        return 0
+
+    return run_cli(PROG, body)
 
 
 if __name__ == "__main__":

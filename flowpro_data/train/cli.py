@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
+from collections.abc import Callable
 
+from flowpro_data.cli_config import ConfigParser, run_cli
 from flowpro_data.console import setup_logging
-from flowpro_data.errors import FlowproError
+from flowpro_data.train.loop import LoopConfig
 
 DESCRIPTION = """\
 Fine-tune a flow-matching action policy on intervention-and-rollback data (RESEARCH.md, RPRO).
@@ -39,109 +40,56 @@ examples:
 """
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from flowpro_data.train.loop import LoopConfig
-    from flowpro_data.train.objective import METHODS
+PROG = "flowpro-train"
 
-    d = LoopConfig(out=Path("."))
-    p = argparse.ArgumentParser(prog="flowpro-train", description=DESCRIPTION, epilog=EXAMPLES,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", type=Path, required=True, help="run directory (created; a rerun resumes)")
-    p.add_argument("--method", choices=METHODS, default=d.method, help=f"training loss (default {d.method})")
-    p.add_argument("--recipe", default=str(d.recipe), help=f"recipe (default {d.recipe})")
-    p.add_argument("--seed", type=int, default=d.seed)
-    g = p.add_argument_group("simulator mode")
-    g.add_argument("--rounds", type=int, default=d.rounds, metavar="K", help=f"fine-tuning rounds (default {d.rounds})")
-    g.add_argument("--expert-episodes", type=int, default=d.expert_episodes,
-                   help=f"demonstrations for round 0 (default {d.expert_episodes})")
-    g.add_argument("--rollout-episodes", type=int, default=d.rollout_episodes,
-                   help=f"policy rollouts per round (default {d.rollout_episodes})")
-    g.add_argument("--eval-episodes", type=int, default=d.eval_episodes,
-                   help=f"evaluation episodes per split after each round (default {d.eval_episodes})")
-    g.add_argument("--sft-steps", type=int, default=d.sft_steps, help=f"round-0 steps (default {d.sft_steps})")
-    g.add_argument("--reference", choices=("sft", "previous"), default=d.reference,
-                   help="frozen reference of preference rounds (default: the SFT checkpoint)")
-    g.add_argument("--camera", choices=("top", "left_wrist", "right_wrist"),
-                   help="let the policy also look at this camera (small CNN; off by default: state only)")
-    g.add_argument("--sft-dataset", type=Path, help="with --init: the demonstrations the checkpoint was trained on")
-    o = p.add_argument_group("offline mode")
-    o.add_argument("--dataset", type=Path, help="dataset whose pairs to train on")
-    o.add_argument("--pairs-round", type=int, metavar="K", help="which pairs/round-KKK.parquet")
-    o.add_argument("--reference-ckpt", type=Path, help="frozen reference (default: --init)")
-    t = p.add_argument_group("training")
-    t.add_argument("--init", type=Path, help="start from this checkpoint (simulator mode: skips round 0)")
-    t.add_argument("--steps", type=int, default=d.round_steps, help=f"steps per round (default {d.round_steps})")
-    t.add_argument("--batch-size", type=int, default=d.batch_size, help=f"global batch (default {d.batch_size})")
-    t.add_argument("--lr", type=float, default=d.lr, help=f"fine-tuning lr, cosine to lr/4 (default {d.lr})")
-    t.add_argument("--beta", type=float, default=d.beta, help=f"implicit-reward scale (default {d.beta})")
-    t.add_argument("--lambda-pro", type=float, default=d.lambda_pro)
-    t.add_argument("--lambda-sft", type=float, default=d.lambda_sft)
-    t.add_argument("--k-draws", type=int, default=d.k_draws, help=f"(t, eps) draws per tuple (default {d.k_draws})")
-    t.add_argument("--stride", type=int, default=d.stride, help="pair every S-th state (default 1)")
-    t.add_argument("--workers", type=int, default=d.workers, help="processes for ingest and pairs (default 2)")
-    t.add_argument("--threads", type=int, default=d.torch_threads,
-                   help=f"torch intra-op threads (default {d.torch_threads}: fastest for the small head)")
-    g.add_argument("--time-limit", type=float, default=d.time_limit_s, metavar="S",
-                   help=f"episode time limit in simulated seconds (default {d.time_limit_s:g})")
-    p.add_argument("-q", "--quiet", action="store_true")
-    return p
+
+def config_parser() -> ConfigParser[LoopConfig]:
+    """The parser, generated from ``LoopConfig`` (its nested ``TrainConfig`` is the training group)."""
+    cp = ConfigParser(LoopConfig, prog=PROG, description=DESCRIPTION, epilog=EXAMPLES)
+    cp.parser.add_argument("-q", "--quiet", action="store_true", help="print only errors")
+    return cp
+
+
+def build_parser() -> argparse.ArgumentParser:
+    return config_parser().parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(quiet=args.quiet)
-    echo = (lambda _msg: None) if args.quiet else print
-    try:
-        if args.dataset is not None or args.pairs_round is not None:
-            return _offline(args, echo)
-        return _simulate(args, echo)
-    except (FlowproError, ValueError) as exc:
-        print(f"flowpro-train: error: {exc}", file=sys.stderr)
-        return 2
+    def body() -> int:
+        cfg, extra = config_parser().parse(argv)
+        setup_logging(quiet=extra.quiet)
+        echo: Callable[[str], None] = (lambda _msg: None) if extra.quiet else print
+        return _offline(cfg, echo) if cfg.offline else _simulate(cfg, echo)
+
+    return run_cli(PROG, body)
 
 
-def _simulate(args: argparse.Namespace, echo) -> int:  # type: ignore[no-untyped-def]
-    from flowpro_data.train.loop import LoopConfig, SimLoop, success_table
+def _simulate(cfg: LoopConfig, echo: Callable[[str], None]) -> int:
+    from flowpro_data.train.loop import SimLoop, success_table
     from flowpro_data.train.plots import plot_rewards
 
-    cfg = LoopConfig(out=args.out, method=args.method, rounds=args.rounds, seed=args.seed, recipe=args.recipe,
-                     expert_episodes=args.expert_episodes, rollout_episodes=args.rollout_episodes,
-                     eval_episodes=args.eval_episodes, sft_steps=args.sft_steps, round_steps=args.steps,
-                     batch_size=args.batch_size, lr=args.lr, beta=args.beta, lambda_pro=args.lambda_pro,
-                     lambda_sft=args.lambda_sft, k_draws=args.k_draws, stride=args.stride,
-                     reference=args.reference, init=args.init, sft_dataset=args.sft_dataset, workers=args.workers,
-                     torch_threads=args.threads, time_limit_s=args.time_limit, camera=args.camera)
     records = SimLoop(cfg, echo=echo).run()
-    png = plot_rewards(args.out / "metrics.jsonl", args.out / "rewards.png")
+    png = plot_rewards(cfg.out / "metrics.jsonl", cfg.out / "rewards.png")
     echo("\n" + success_table(records))
-    echo(f"\nrun directory: {args.out} (summary.json, metrics.jsonl{', rewards.png' if png else ''})")
+    echo(f"\nrun directory: {cfg.out} (summary.json, metrics.jsonl{', rewards.png' if png else ''})")
     return 0
 
 
-def _offline(args: argparse.Namespace, echo) -> int:  # type: ignore[no-untyped-def]
-    from flowpro_data.errors import UsageError
-    from flowpro_data.train.distributed import setup
-    from flowpro_data.train.loop import offline_round
-    from flowpro_data.train.objective import LossWeights
-    from flowpro_data.train.plots import plot_rewards
-    from flowpro_data.train.trainer import TrainConfig
-
-    missing = [flag for flag, v in (("--dataset", args.dataset), ("--pairs-round", args.pairs_round),
-                                    ("--init", args.init)) if v is None]
-    if missing:
-        raise UsageError(f"offline mode needs --dataset, --pairs-round and --init; missing {', '.join(missing)}")
+def _offline(cfg: LoopConfig, echo: Callable[[str], None]) -> int:
     import torch
 
-    torch.set_num_threads(args.threads)
+    from flowpro_data.train.distributed import setup
+    from flowpro_data.train.loop import offline_round
+    from flowpro_data.train.plots import plot_rewards
+
+    assert cfg.dataset is not None and cfg.pairs_round is not None and cfg.init is not None  # LoopConfig checks
+    torch.set_num_threads(cfg.torch_threads)
     dist = setup()
-    tcfg = TrainConfig(method=args.method, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                       lr_final=args.lr / 4, k_draws=args.k_draws, seed=args.seed,
-                       weights=LossWeights(args.beta, args.lambda_pro, args.lambda_sft))
-    ckpt, _sizes = offline_round(args.dataset, args.pairs_round, args.init, args.out, tcfg,
-                                reference=args.reference_ckpt, sft=args.sft_dataset, dist=dist,
-                                echo=echo if dist.is_main else (lambda _m: None))
+    ckpt, _sizes = offline_round(cfg.dataset, cfg.pairs_round, cfg.init, cfg.out, cfg.train,
+                                 reference=cfg.reference_ckpt, sft=cfg.sft_dataset, dist=dist,
+                                 echo=echo if dist.is_main else (lambda _m: None))
     if dist.is_main:
-        plot_rewards(args.out / "metrics.jsonl", args.out / "rewards.png")
+        plot_rewards(cfg.out / "metrics.jsonl", cfg.out / "rewards.png")
         echo(f"checkpoint: {ckpt}")
     return 0
 

@@ -26,14 +26,16 @@ import dataclasses
 import json
 import logging
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
 import torch
 
-from flowpro_data.errors import DatasetError, FlowproError, UsageError
+from flowpro_data.cli_config import option, parse_size
+from flowpro_data.errors import DatasetError, FlowproError, NoInterventionsError, UsageError
 from flowpro_data.recipe import Recipe, load_recipe
+from flowpro_data.sim.render import CAMERAS
 from flowpro_data.train.checkpoint import load_checkpoint, save_checkpoint
 from flowpro_data.train.data import (
     CameraInput,
@@ -43,7 +45,7 @@ from flowpro_data.train.data import (
     round_buffers,
 )
 from flowpro_data.train.distributed import Dist
-from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS, LossWeights
+from flowpro_data.train.objective import PREFERENCE_METHODS
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 from flowpro_data.train.rollout import ChunkPolicy, EvalResult, evaluate
 from flowpro_data.train.trainer import TrainConfig, TupleSet, train_round
@@ -55,83 +57,117 @@ SESSION_EPISODES = 10
 """Episodes per recorded session file."""
 
 
+def _round_training() -> TrainConfig:
+    return TrainConfig(batch_size=64)
+
+
+SIM, OFFLINE, TRAINING = "simulator mode", "offline mode", "training"
+
+
 @dataclass(frozen=True)
 class LoopConfig:
-    """Settings of ``flowpro-train`` in simulator mode (defaults: a CPU-sized version of the paper's protocol)."""
+    """Settings of ``flowpro-train``, both modes (the command line is generated from them): the run, the
+    simulator loop's scale and policy, and ``train``, the settings of every fine-tuning round (round 0 uses
+    them too, with method sft and the ``sft_*`` values). Defaults: a CPU-sized version of the paper's
+    protocol."""
 
-    out: Path
-    """Run directory (see module docstring)."""
-    method: str = "rpro"
-    rounds: int = 3
+    out: Path = option(metavar="RUN")
+    """Run directory (created; a rerun resumes, see the module docstring)."""
     seed: int = 0
+    """Seeds recording, initialisation and training (simulator mode: round K trains with seed * 1000 + K)."""
+    train: TrainConfig = option(default_factory=_round_training, prefix="", group=TRAINING)
     recipe: str | Path = "sim_bimanual"
-    expert_episodes: int = 40
+    """Recipe (a shipped name or a .toml path)."""
+    rounds: int = option(3, metavar="K", group=SIM)
+    """Fine-tuning rounds after round 0."""
+    expert_episodes: int = option(40, group=SIM)
     """Demonstrations for round 0 (SFT data)."""
-    rollout_episodes: int = 20
+    rollout_episodes: int = option(20, group=SIM)
     """Policy rollouts per round, with the scripted operator intervening (the data budget per round)."""
-    eval_episodes: int = 20
+    eval_episodes: int = option(20, group=SIM)
     """Evaluation episodes per split (in- and out-of-distribution) after every round."""
-    sft_steps: int = 4000
-    round_steps: int = 1000
-    batch_size: int = 64
-    sft_lr: float = 1e-3
-    lr: float = 3e-4
-    """Fine-tuning lr (cosine-decayed to lr / 4 after warm-up, as the paper's 1e-5 -> 2.5e-6)."""
-    warmup_steps: int = 100
-    k_draws: int = 4
-    """(t, eps) draws per tuple in the fine-tuning rounds (shared by chosen, rejected, policy, reference)."""
-    sft_k_draws: int = 1
+    sft_steps: int = option(4000, group=SIM)
+    """Training steps of round 0 (SFT on the demonstrations)."""
+    sft_lr: float = option(1e-3, group=SIM)
+    """Learning rate of round 0 (cosine-decayed to sft_lr / 4)."""
+    sft_k_draws: int = option(1, group=SIM)
     """Draws per tuple in round 0: plain behaviour cloning needs no shared draws, so more steps for the cost."""
-    beta: float = 10.0
-    lambda_pro: float = 1.0
-    lambda_sft: float = 1.0
-    stride: int = 1
-    """Pair every stride-th state (flowpro-build-pairs --stride)."""
-    reference: Reference = "sft"
+    reference: Reference = option("sft", group=SIM)
     """The frozen reference of preference rounds: the SFT checkpoint, or the previous round's policy."""
-    hidden: int = 256
-    depth: int = 3
-    n_execute: int = 10
-    time_limit_s: float = 25.0
-    camera: str | None = None
-    """Let the policy also look at this simulator camera (top, left_wrist, right_wrist); None: state only.
-    Recording then renders that camera at ``camera_resolution`` and ingests it as H.264."""
-    camera_resolution: tuple[int, int] = (96, 128)
-    image_size: tuple[int, int] = (48, 64)
-    """(height, width) the policy's encoder sees."""
-    init: Path | None = None
-    """Start from this SFT checkpoint instead of training round 0 (with ``sft_dataset``): lets methods share
-    one round 0 per seed."""
-    sft_dataset: Path | None = None
-    workers: int = 2
-    torch_threads: int = 1
+    hidden: int = option(256, group=SIM)
+    """Width of a new policy's MLP (a checkpoint given with --init brings its own)."""
+    depth: int = option(3, group=SIM)
+    """Hidden layers of a new policy's MLP."""
+    n_execute: int = option(10, group=SIM)
+    """Actions of each predicted chunk executed before the policy predicts again."""
+    time_limit_s: float = option(25.0, flags=("--time-limit",), metavar="S", group=SIM)
+    """Episode time limit in simulated seconds."""
+    camera: str | None = option(None, choices=CAMERAS, group=SIM)
+    """Let the policy also look at this simulator camera (small CNN; default: state only). Recording then
+    renders that camera at camera_resolution and ingests it as H.264."""
+    camera_resolution: tuple[int, int] = option((96, 128), parse=parse_size, metavar="HxW", group=SIM)
+    """(height, width) the simulator renders the policy's camera at (default 96x128)."""
+    image_size: tuple[int, int] = option((48, 64), parse=parse_size, metavar="HxW", group=SIM)
+    """(height, width) the policy's encoder sees (default 48x64)."""
+    sft_dataset: Path | None = option(None, group=SIM)
+    """With --init: the demonstrations the checkpoint was trained on (lets methods share one round 0 per
+    seed)."""
+    dataset: Path | None = option(None, group=OFFLINE)
+    """Dataset whose pairs to train on (offline mode: --dataset D --pairs-round K --init CKPT)."""
+    pairs_round: int | None = option(None, metavar="K", group=OFFLINE)
+    """Which pairs/round-KKK.parquet of --dataset."""
+    reference_ckpt: Path | None = option(None, group=OFFLINE)
+    """Frozen reference of a preference method (default: --init)."""
+    overwrite: bool = option(False, group=OFFLINE)
+    """Start a finished or different run in --out afresh instead of refusing (its files are replaced)."""
+    init: Path | None = option(None, metavar="CKPT", group=TRAINING)
+    """Start from this checkpoint (simulator mode: an SFT checkpoint, with --sft-dataset; round 0 is
+    skipped)."""
+    stride: int = option(1, metavar="S", group=TRAINING)
+    """Pair every S-th state (flowpro-build-pairs --stride)."""
+    workers: int = option(2, group=TRAINING)
+    """Processes for ingest and pairs."""
+    torch_threads: int = option(1, flags=("--threads",), group=TRAINING)
     """Intra-op threads of torch. The head is small: one thread is fastest, and two threads on a busy 2-core
     machine made a step 9x slower (measured: 53 ms vs 484 ms)."""
 
     def __post_init__(self) -> None:
         problems = []
-        if self.method not in METHODS:
-            problems.append(f"method {self.method!r} (valid: {', '.join(METHODS)})")
-        if self.reference not in ("sft", "previous"):
-            problems.append(f"reference {self.reference!r} (valid: sft, previous)")
-        for name in ("rounds", "expert_episodes", "rollout_episodes", "sft_steps", "round_steps", "batch_size",
-                     "stride", "k_draws"):
+        for name in ("rounds", "expert_episodes", "rollout_episodes", "sft_steps", "stride", "sft_k_draws",
+                     "hidden", "depth", "n_execute", "workers", "torch_threads"):
             if getattr(self, name) < (0 if name == "rounds" else 1):
                 problems.append(f"{name} must be >= {0 if name == 'rounds' else 1}, got {getattr(self, name)}")
         if self.eval_episodes < 0:
             problems.append(f"eval_episodes must be >= 0, got {self.eval_episodes}")
-        if (self.init is None) != (self.sft_dataset is None):
+        if not (self.sft_lr > 0 and self.time_limit_s > 0):
+            problems.append(f"sft_lr and time_limit_s must be > 0, got {self.sft_lr}, {self.time_limit_s}")
+        if self.offline:
+            missing = [flag for flag, v in (("--dataset", self.dataset), ("--pairs-round", self.pairs_round),
+                                            ("--init", self.init)) if v is None]
+            if missing:
+                problems.append("offline mode needs --dataset, --pairs-round and --init; missing "
+                                + ", ".join(missing))
+        elif (self.init is None) != (self.sft_dataset is None):
             problems.append("init and sft_dataset go together (the SFT checkpoint and the data it was trained on)")
         if problems:
-            raise UsageError("flowpro-train: " + "; ".join(problems))
+            raise UsageError("; ".join(problems))
+
+    @property
+    def offline(self) -> bool:
+        """Offline mode: one round on an existing dataset's pairs (--dataset / --pairs-round given)."""
+        return self.dataset is not None or self.pairs_round is not None
+
+    @property
+    def method(self) -> str:
+        return self.train.method
 
     def train_config(self, round_k: int) -> TrainConfig:
-        sft = round_k == 0
-        lr = self.sft_lr if sft else self.lr
-        return TrainConfig(method="sft" if sft else self.method, steps=self.sft_steps if sft else self.round_steps,
-                           batch_size=self.batch_size, lr=lr, lr_final=lr / 4, warmup_steps=self.warmup_steps,
-                           k_draws=self.sft_k_draws if sft else self.k_draws, seed=self.seed * 1000 + round_k,
-                           weights=LossWeights(self.beta, self.lambda_pro, self.lambda_sft))
+        """Round 0: SFT with the sft_* settings; round K: ``train`` with seed * 1000 + K."""
+        seed = self.seed * 1000 + round_k
+        if round_k == 0:
+            return replace(self.train, method="sft", steps=self.sft_steps, lr=self.sft_lr, lr_final=None,
+                           k_draws=self.sft_k_draws, seed=seed)
+        return replace(self.train, seed=seed)
 
 
 @dataclass
@@ -291,9 +327,7 @@ class SimLoop:
             try:
                 build_pairs(BuildConfig(dataset=dataset, round=k, recipe=self.recipe, sft=sft_root,
                                         stride=self.cfg.stride, workers=self.cfg.workers))
-            except DatasetError as exc:
-                if "no interventions" not in str(exc):
-                    raise
+            except NoInterventionsError:
                 self.echo(f"round {k}: the operator did not intervene; training on earlier rounds and SFT data")
                 out = round_buffers(None, k, earlier=earlier, corrections_only=dagger, vision=self.vision)
                 out["sft"] = demonstration_tuples(read_policy_frames(sft_root), self.recipe.chunk_horizon,

@@ -14,6 +14,7 @@ from typing import Literal, get_args
 import torch
 from torch import Tensor
 
+from flowpro_data.errors import UsageError
 from flowpro_data.train.losses import contrastive_term, dpo_sft_loss, implicit_reward, pro_loss, rpro_loss
 from flowpro_data.train.policy import FlowLossModel
 
@@ -27,12 +28,16 @@ class LossWeights:
     """beta and the lambdas (not published for RPRO: RESEARCH.md says sweep beta per method)."""
 
     beta: float = 10.0
+    """Implicit-reward scale: r = (beta / 2) * (l_reference - l_policy). Not published and decides a lot: sweep it
+    (bench/train/ablation.py does)."""
     lambda_pro: float = 1.0
+    """Weight of the PRO term (rpro)."""
     lambda_sft: float = 1.0
+    """Weight of the SFT term on the chosen chunk (rpro, dpo_sft)."""
 
     def __post_init__(self) -> None:
         if self.beta <= 0 or self.lambda_pro < 0 or self.lambda_sft < 0:
-            raise ValueError(f"need beta > 0 and lambdas >= 0, got {self}")
+            raise UsageError(f"need beta > 0 and lambdas >= 0, got {self}")
 
 
 @dataclass(frozen=True)

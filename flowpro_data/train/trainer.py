@@ -12,14 +12,15 @@ import json
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from flowpro_data.cli_config import option
 from flowpro_data.console import progress
-from flowpro_data.errors import FlowproError
+from flowpro_data.errors import DatasetError, FlowproError, TrainingDivergedError, UsageError
 from flowpro_data.pairs.mixing import BUFFERS, BatchMixSampler, MixSchedule
 from flowpro_data.train.checkpoint import load_train_state, save_train_state
 from flowpro_data.train.distributed import Dist
@@ -34,29 +35,34 @@ from flowpro_data.train.objective import (
 from flowpro_data.train.policy import FlowPolicy
 
 
-class TrainingDivergedError(FlowproError):
-    """The loss or the gradients became NaN/inf; the policy holds the last good weights."""
-
-
 @dataclass(frozen=True)
 class TrainConfig:
-    """Settings of one training round (``flowpro-train`` fills it from the recipe and the command line)."""
+    """Settings of one training round (``flowpro-train``: ``LoopConfig.train``, from the command line)."""
 
-    method: str = "rpro"
+    method: str = option("rpro", choices=METHODS)
+    """Training loss: sft (behaviour cloning on every chosen chunk), dagger (behaviour cloning on the
+    operator's corrections and the demonstrations only), dpo (Flow-DPO), dpo_sft, pro (PRO without SFT),
+    rpro (lambda_PRO * L_PRO + lambda_SFT * L_SFT)."""
     steps: int = 1000
+    """Optimiser steps of the round."""
     batch_size: int = 20
-    """Global batch (the paper: 20)."""
+    """Global batch, over all processes (the paper: 20)."""
     lr: float = 3e-4
-    lr_final: float = 7.5e-5
-    """Cosine decay ends here (the paper decays 1e-5 -> 2.5e-6, a factor 4; a head trained from scratch
-    needs a larger lr than a pre-trained pi0)."""
+    """Peak learning rate of AdamW, after the linear warm-up."""
+    lr_final: float | None = None
+    """Cosine decay ends here (default lr / 4: the paper decays 1e-5 -> 2.5e-6, a factor 4; a head trained
+    from scratch needs a larger lr than a pre-trained pi0)."""
     warmup_steps: int = 100
+    """Steps of linear warm-up to lr."""
     weight_decay: float = 1e-4
+    """AdamW weight decay."""
     grad_clip: float = 1.0
+    """Global gradient-norm clip."""
     k_draws: int = 4
     """(t, eps) draws per tuple, shared by chosen, rejected, policy and reference (not published for RPRO)."""
-    weights: LossWeights = field(default_factory=LossWeights)
+    weights: LossWeights = option(default_factory=LossWeights, prefix="")
     seed: int = 0
+    """Seeds the draws, the sampler and the data order."""
 
     def __post_init__(self) -> None:
         problems = []
@@ -65,12 +71,17 @@ class TrainConfig:
         for name in ("steps", "batch_size", "k_draws"):
             if getattr(self, name) < 1:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not 0 < self.lr_final <= self.lr:
-            problems.append(f"need 0 < lr_final <= lr, got lr={self.lr}, lr_final={self.lr_final}")
+        if not 0 < self.final_lr <= self.lr:
+            problems.append(f"need 0 < lr_final <= lr, got lr={self.lr}, lr_final={self.final_lr}")
         if self.warmup_steps < 0 or self.grad_clip <= 0:
             problems.append(f"warmup_steps >= 0 and grad_clip > 0 required, got {self.warmup_steps}, {self.grad_clip}")
         if problems:
-            raise ValueError("TrainConfig: " + "; ".join(problems))
+            raise UsageError("TrainConfig: " + "; ".join(problems))
+
+    @property
+    def final_lr(self) -> float:
+        """Where the cosine decay ends: lr_final, or lr / 4 when it is not set."""
+        return self.lr / 4 if self.lr_final is None else self.lr_final
 
 
 @dataclass(frozen=True)
@@ -101,7 +112,7 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
         return cfg.lr * (step + 1) / cfg.warmup_steps
     span = max(cfg.steps - cfg.warmup_steps, 1)
     progress_frac = min((step - cfg.warmup_steps) / span, 1.0)
-    return cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * progress_frac))
+    return cfg.final_lr + 0.5 * (cfg.lr - cfg.final_lr) * (1 + math.cos(math.pi * progress_frac))
 
 
 @dataclass
@@ -133,13 +144,13 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
     if cfg.method in PREFERENCE_METHODS and reference is None:
         raise ValueError(f"method {cfg.method} needs a reference policy")
     if cfg.batch_size % dist.world:
-        raise ValueError(f"batch_size {cfg.batch_size} must be a multiple of the {dist.world} processes")
+        raise UsageError(f"batch_size {cfg.batch_size} must be a multiple of the {dist.world} processes")
     order = [b for b in BUFFERS if b in buffers and len(buffers[b])]
     if not order:
-        raise ValueError("no training tuples: every buffer is empty")
+        raise DatasetError("no training tuples: every buffer is empty")
     data = concat_tuples([buffers[b] for b in order])
     if policy.cfg.camera and data.images is None:
-        raise ValueError(f"the policy looks at camera {policy.cfg.camera!r} but the tuples carry no frames")
+        raise DatasetError(f"the policy looks at camera {policy.cfg.camera!r} but the tuples carry no frames")
     g = torch.Generator().manual_seed(cfg.seed)
     N, H, A = data.chosen.shape
     t = torch.rand(N, cfg.k_draws, generator=g)

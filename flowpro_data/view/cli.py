@@ -5,10 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
-from flowpro_data.errors import FlowproError
-from flowpro_data.recipe import DEFAULT_RECIPE
+from flowpro_data.cli_config import Cli, ConfigParser, run_cli
+from flowpro_data.view.build import ViewConfig
 
 DESCRIPTION = """\
 Show one preference pair (contract 3) and one episode of a flowpro dataset in Rerun.
@@ -26,43 +25,41 @@ the entity paths and the layout.
 """
 
 
+PROG = "flowpro-view"
+
+
+def config_parser() -> ConfigParser[ViewConfig]:
+    """The parser, generated from ``ViewConfig`` (its field docstrings are the help)."""
+    cp = ConfigParser(ViewConfig, prog=PROG, description=DESCRIPTION, overrides={
+        "dataset": Cli(positional=True, metavar="DATASET"), "episode": Cli(metavar="E"),
+        "pair": Cli(metavar="N"), "round": Cli(metavar="K"), "save": Cli(metavar="FILE.rrd")})
+    cp.parser.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
+    return cp
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flowpro-view", description=DESCRIPTION,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset written by flowpro-ingest")
-    p.add_argument("--episode", type=int, metavar="E", help="show episode E (default: the pair's state's episode)")
-    p.add_argument("--pair", type=int, metavar="N",
-                   help="show row N of the pairs table (default: its first preference pair)")
-    p.add_argument("--round", type=int, metavar="K", help="the pairs table's round (default: the latest)")
-    p.add_argument("--recipe", default=DEFAULT_RECIPE,
-                   help=f"recipe with the robot's kinematics (default {DEFAULT_RECIPE})")
-    p.add_argument("--save", type=Path, metavar="FILE.rrd", help="write an .rrd file instead of opening a viewer")
-    p.add_argument("--no-video", action="store_true", help="do not decode or log camera frames")
-    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
-    return p
+    return config_parser().parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run flowpro-view; returns the exit status (2 for bad input, printed as ``flowpro-view: error: ...``)."""
-    args = build_parser().parse_args(argv)
     t0 = time.perf_counter()
-    from flowpro_data.view.build import ViewConfig, build_view, write_view
 
-    try:
-        cfg = ViewConfig(dataset=args.dataset, episode=args.episode, pair=args.pair, round=args.round,
-                         recipe=args.recipe, save=args.save, video=not args.no_video)
+    def body() -> int:
+        cfg, extra = config_parser().parse(argv)
+        from flowpro_data.view.build import build_view, write_view
+
         result = build_view(cfg)
         write_view(result, cfg.save)
-    except FlowproError as exc:
-        print(f"flowpro-view: error: {exc}", file=sys.stderr)
-        return 2
-    if not args.quiet:
-        where = "sent to the viewer" if cfg.save is None else \
-            f"wrote {cfg.save} ({cfg.save.stat().st_size / 2**20:.2f} MiB)"
-        print(f"flowpro-view: {where} in {time.perf_counter() - t0:.1f} s")
-        for line in result.summary:
-            print(f"  {line}")
-    return 0
+        if not extra.quiet:
+            where = "sent to the viewer" if cfg.save is None else \
+                f"wrote {cfg.save} ({cfg.save.stat().st_size / 2**20:.2f} MiB)"
+            print(f"flowpro-view: {where} in {time.perf_counter() - t0:.1f} s")
+            for line in result.summary:
+                print(f"  {line}")
+        return 0
+
+    return run_cli(PROG, body)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from flowpro_data.errors import FlowproError
+from flowpro_data.errors import FlowproError, UsageError
 from flowpro_data.pairs.mixing import MixSchedule
 from flowpro_data.train.objective import LossWeights
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
@@ -64,7 +64,7 @@ def test_rpro_round_changes_parameters_and_lowers_the_loss() -> None:
 
 
 def test_config_checks_list_every_problem() -> None:
-    with pytest.raises(ValueError, match="method 'ppo' \\(valid: sft, dagger, dpo, dpo_sft, pro, rpro\\); "
+    with pytest.raises(UsageError, match="method 'ppo' \\(valid: sft, dagger, dpo, dpo_sft, pro, rpro\\); "
                                          "steps must be >= 1"):
         TrainConfig(method="ppo", steps=0)
 

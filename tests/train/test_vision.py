@@ -14,14 +14,15 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from flowpro_data.train.data import CameraInput, demonstration_tuples, read_policy_frames
 from flowpro_data.train.loop import LoopConfig, SimLoop
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
+from flowpro_data.train.trainer import TrainConfig
 from flowpro_data.train.vision import resize_rgb
 
 
 @pytest.fixture(scope="module")
 def camera_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("cam") / "run"
-    cfg = LoopConfig(out=out, method="rpro", rounds=1, expert_episodes=2, rollout_episodes=1, eval_episodes=1,
-                     sft_steps=8, round_steps=3, batch_size=8, time_limit_s=5.0, camera="top",
+    cfg = LoopConfig(out=out, rounds=1, expert_episodes=2, rollout_episodes=1, eval_episodes=1, sft_steps=8,
+                     train=TrainConfig(method="rpro", steps=3, batch_size=8), time_limit_s=5.0, camera="top",
                      camera_resolution=(48, 64), image_size=(24, 32), workers=1)
     SimLoop(cfg, echo=lambda _m: None).run()
     return out
