@@ -81,7 +81,7 @@ class IngestArgs:
     verbose: int = option(0, flags=("-v", "--verbose"), count=True)
     """More log output (-v: debug)."""
     quiet: bool = option(False, flags=("-q", "--quiet"))
-    """Print only errors."""
+    """Print only errors and rejected logs (on stderr)."""
 
     @property
     def report_path(self) -> Path:
@@ -110,10 +110,28 @@ def _run(args: IngestArgs) -> int:
     from flowpro_data.ingest.run import IngestConfig, run_ingest  # heavy imports only once arguments parse
 
     report = run_ingest(project(args, IngestConfig, report=args.report_path))
-    if not args.quiet:
-        print(report.summary())
-        print(f"report: {args.report_path}")
+    _print_outcome(report, args.report_path, args.quiet)
     return report.exit_code
+
+
+def _print_outcome(report: Any, report_path: Path, quiet: bool) -> None:
+    """The summary on stdout; with -q only what went wrong, on stderr: every rejected log (or left-out
+    source episode) and every error, so a failing run is never silent (its exit status alone says little)."""
+    if not quiet:
+        print(report.summary())
+        print(f"report: {report_path}")
+        return
+    if hasattr(report, "logs"):  # an IngestReport
+        lines = [f"{r.log}: {r.status}: {e}" for r in report.logs for e in (r.errors or ["(no message)"])
+                 if r.status == "rejected" or r.errors]
+    else:  # an ImportReport (--from-lerobot)
+        lines = [f"{report.source}: left out: {r}" for r in report.rejected]
+    if report.exit_code != 0 and not report.dataset_written:
+        lines.append(f"dataset {report.dataset} was not changed")
+    for line in lines:
+        print(f"flowpro-ingest: {line}", file=sys.stderr)
+    if lines:
+        print(f"flowpro-ingest: report: {report_path}", file=sys.stderr)
 
 
 LOG_ONLY_OPTIONS = ("task", "append", "force", "codec", "workers")
@@ -147,9 +165,7 @@ def _from_lerobot(args: IngestArgs) -> int:
         negative_s = load_recipe(args.recipe).takeover_negative_s if args.recipe else DEFAULT_NEGATIVE_SECONDS
     report = run_from_lerobot(project(args, FromLerobotConfig, source=args.from_lerobot,
                                       negative_seconds=negative_s, report=args.report_path))
-    if not args.quiet:
-        print(report.summary())
-        print(f"report: {args.report_path}")
+    _print_outcome(report, args.report_path, args.quiet)
     return report.exit_code
 
 
