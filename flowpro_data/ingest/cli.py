@@ -18,7 +18,8 @@ v3.0 dataset. Every contiguous control segment becomes one episode; frames carry
 (0 autonomous, 1 rolled-back policy segment, 2 operator correction) and intervention.index, and
 meta/interventions.parquet lists every intervention. The rewind and scene reset are not written.
 
-Inputs may be .mcap files, directories of them, or ROS 2 bag directories (metadata.yaml + .mcap).
+Inputs may be .mcap files, ROS 1 .bag files, ROS 2 bags (a directory with metadata.yaml and .mcap or
+.db3 files, or a lone .db3), or directories of them. Cameras may be JPEG/PNG or raw 8-bit images.
 Without --recipe, joint names come from the JointState messages on /joint_states and /action,
 cameras from /camera/NAME/compressed, and the frame rate is 30 fps.
 
@@ -52,7 +53,7 @@ class IngestArgs:
     help). The fields that ``IngestConfig`` / ``FromLerobotConfig`` share by name pass on to them."""
 
     inputs: tuple[str, ...] = option((), positional=True, metavar="LOG_OR_DIR")
-    """.mcap files, directories, or ROS 2 bags."""
+    """.mcap, .bag or .db3 files, ROS 2 bags, or directories."""
     out: Path = option(metavar="DATASET")
     """Dataset directory to write."""
     recipe: str | None = option(None, metavar="R")
