@@ -21,7 +21,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from flowpro_data.errors import DatasetError
+from flowpro_data.errors import DatasetError, NoInterventionsError
 from flowpro_data.keys import (
     ACTION,
     CHUNK_FILE_GLOB,
@@ -219,8 +219,8 @@ def read_interventions(root: Path, frames: Frames | None = None) -> pa.Table:
         raise DatasetError(f"{root} was not ingested by flowpro-ingest: {INTERVENTIONS_PATH} is missing")
     table = read_parquet(path)
     if table.num_rows == 0:
-        raise DatasetError(f"{root} has no interventions ({INTERVENTIONS_PATH} is empty): preference pairs need "
-                           "rollouts with operator corrections; plain demonstrations go in with --sft")
+        raise NoInterventionsError(f"{root} has no interventions ({INTERVENTIONS_PATH} is empty): preference pairs "
+                                   "need rollouts with operator corrections; plain demonstrations go in with --sft")
     if frames is not None:
         problems = intervention_problems(table, frames)
         if problems:

@@ -40,12 +40,16 @@ class LossWeights:
     not in our copy of the paper: sweep beta per method; docs/method.md)."""
 
     beta: float | None = None
+    """Implicit-reward scale: r = (beta / 2) * (l_reference - l_policy) (default: the method's, 10). Not
+    published and decides a lot: sweep it (bench/train/ablation.py does)."""
     lambda_pro: float = 1.0
+    """Weight of the PRO term (rpro)."""
     lambda_sft: float = 1.0
+    """Weight of the SFT term on the chosen chunk (rpro, dpo_sft)."""
 
     def __post_init__(self) -> None:
         if (self.beta is not None and self.beta <= 0) or self.lambda_pro < 0 or self.lambda_sft < 0:
-            raise ValueError(f"need beta > 0 and lambdas >= 0, got {self}")
+            raise UsageError(f"need beta > 0 and lambdas >= 0, got {self}")
 
 
 @dataclass(frozen=True)
