@@ -6,10 +6,10 @@ rollbacks and teleoperated corrections; expert mode: plain demonstrations). ``Bi
 step-level simulator (reset / step / observation) for other drivers such as a gymnasium wrapper,
 and any object following the ``Policy`` protocol can drive it.
 
-Modules: scene (layout, placements), physics (BimanualSim), motion (waypoints, IK tracking),
-policy (Policy, scripted agents), operator (failure detection, teleoperation), render (OpenCV
-cameras), timing (clocks), episode (the recorded control loop), session (SimConfig,
-record_session), cli (flowpro-sim-record).
+Modules: scene (layout, placements), physics (BimanualSim), batch (BatchedSim: N unrecorded episodes
+stepped as arrays, for evaluation), motion (waypoints, IK tracking), policy (Policy, scripted agents),
+operator (failure detection, teleoperation), render (OpenCV cameras), timing (clocks), episode (the
+recorded control loop), session (SimConfig, record_session), cli (flowpro-sim-record).
 """
 
 from flowpro_data.sim.episode import EpisodeResult, InterventionRecord
