@@ -40,6 +40,10 @@ class BatchedSim:
         self.sim = sim
         self.params = sim.params
         self.tick_count = 0
+        prm = sim.params
+        self._alpha = 1.0 - np.exp(-prm.dt_s / prm.time_constant_s)
+        self._vmax = sim.velocity_limit_rad_s * prm.dt_s
+        self._gi = np.asarray(sim.gripper_index)
         self.reset([])
 
     @property
@@ -118,18 +122,17 @@ class BatchedSim:
         """One physics step of every episode (``BimanualSim.tick``)."""
         sim, prm = self.sim, self.params
         dt = prm.dt_s
-        target = np.clip(np.asarray(q_target_rad, dtype=np.float64), sim.lower_rad, sim.upper_rad)
-        alpha = 1.0 - np.exp(-dt / prm.time_constant_s)
-        vmax = sim.velocity_limit_rad_s * dt
-        dq = np.clip(alpha * (target - self.q_rad), -vmax, vmax)
+        # np.clip(x, lo, hi) is minimum(maximum(x, lo), hi), element by element: the ufuncs save its overhead
+        lo, hi, vmax = sim.lower_rad, sim.upper_rad, self._vmax
+        target = np.minimum(np.maximum(np.asarray(q_target_rad, dtype=np.float64), lo), hi)
+        dq = np.minimum(np.maximum(self._alpha * (target - self.q_rad), -vmax), vmax)
         q_prev = self.q_rad
-        q_new = np.clip(q_prev + dq, sim.lower_rad, sim.upper_rad)
+        q_new = np.minimum(np.maximum(q_prev + dq, lo), hi)
         contact = prm.gripper_contact_rad
-        gi = np.asarray(sim.gripper_index)
         held = self.held_by >= 0
         rows = np.flatnonzero(held)
         if rows.size:  # a held cube blocks the holding gripper from closing past contact
-            cols = gi[self.held_by[rows]]
+            cols = self._gi[self.held_by[rows]]
             q_new[rows, cols] = np.maximum(q_new[rows, cols], np.minimum(q_prev[rows, cols], contact))
         self.q_rad = q_new
         self.qd_rad_s = (q_new - q_prev) / dt
@@ -138,9 +141,9 @@ class BatchedSim:
 
     def _update_cube(self, q_prev: FloatArray, held: BoolArray) -> None:
         """Release, grasp and fall as ``BimanualSim._update_cube``; the held cube's pose is read lazily."""
-        prm, sim, tick = self.params, self.sim, self.tick_count
+        prm, tick = self.params, self.tick_count
         contact = prm.gripper_contact_rad
-        gi = np.asarray(sim.gripper_index)
+        gi = self._gi
         fall = ~held
         held_rows = np.flatnonzero(held)
         if held_rows.size:
@@ -154,12 +157,10 @@ class BatchedSim:
                 self.vz_m_s[i] = 0.0
                 self.grasp_tick[i] = -1
                 fall[i] = True
-        free_rows = np.flatnonzero(~held)
-        if free_rows.size:
-            closing = (q_prev[free_rows][:, gi] > contact) & (contact >= self.q_rad[free_rows][:, gi])
-            for i in free_rows[closing.any(axis=1)]:
-                if self._try_grasp(int(i), q_prev[i]):
-                    fall[i] = False
+        closing = ~held & ((q_prev[:, gi] > contact) & (contact >= self.q_rad[:, gi])).any(axis=1)
+        for i in np.flatnonzero(closing):
+            if self._try_grasp(int(i), q_prev[i]):
+                fall[i] = False
         self._fall(np.flatnonzero(fall))
 
     def _try_grasp(self, i: int, q_prev: FloatArray) -> bool:
