@@ -3,15 +3,16 @@
 - ``convert_with_add_frame``: the converter a user writes today on lerobot's own path: read the MCAP,
   pick the frame-grid samples, decode each JPEG, ``add_frame`` / ``save_episode`` / ``finalize`` with
   lerobot's default settings (PNG staging, then AV1 encoding of each episode).
-- ``encode_only``: the ceiling: PyAV decodes the same JPEG frames and encodes them with the same codec
-  settings, nothing else (no MCAP reading, no parquet, no stats).
+- ``encode_only``: the ceiling: OpenCV decodes the same JPEG frames (cv2.imdecode) and PyAV encodes them
+  with the same codec settings, one camera after the other, nothing else (no MCAP reading, no parquet, no
+  stats). (An earlier ceiling decoded with FFmpeg's mjpeg decoder, which is slower than OpenCV's
+  libjpeg-turbo: ingest then looked faster than its own ceiling.)
 Both produce the same frames as flowpro-ingest: the grid and sample choice come from flowpro's own
 planner so the comparison is about writing, not about alignment rules.
 """
 
 from __future__ import annotations
 
-import threading
 from fractions import Fraction
 from pathlib import Path
 
@@ -83,7 +84,8 @@ def convert_with_add_frame(logs: list[Path], out: Path, recipe: Recipe) -> int:
 
 def _encode_camera(jpegs: list[bytes], ordinals: np.ndarray, path: Path, fps: int, video: VideoSettings,
                    size: tuple[int, int]) -> None:
-    decoder = av.CodecContext.create("mjpeg", "r")
+    """One camera: OpenCV decodes each needed JPEG (cv2.imdecode, BGR), PyAV encodes it (the frame goes in
+    as bgr24 and PyAV converts it to the stream's pix_fmt), nothing else."""
     with av.open(str(path), "w") as container:
         stream = container.add_stream(video.codec, rate=fps, options=video.codec_options())
         stream.height, stream.width = size
@@ -92,9 +94,10 @@ def _encode_camera(jpegs: list[bytes], ordinals: np.ndarray, path: Path, fps: in
         last, frame = -1, None
         for pts, ordinal in enumerate(ordinals):
             if ordinal != last:
-                (frame,) = decoder.decode(av.Packet(jpegs[ordinal]))
-                frame = frame.reformat(format=video.pix_fmt)
+                bgr = cv2.imdecode(np.frombuffer(jpegs[ordinal], np.uint8), cv2.IMREAD_COLOR)
+                frame = av.VideoFrame.from_ndarray(bgr, format="bgr24")
                 last = ordinal
+            assert frame is not None
             frame.pts = pts
             for packet in stream.encode(frame):
                 container.mux(packet)
@@ -115,19 +118,11 @@ def prepare_encode_only(logs: list[Path], recipe: Recipe) -> list[tuple[list[byt
 
 
 def encode_only(jobs: list[tuple[list[bytes], np.ndarray, tuple[int, int]]], workdir: Path, fps: int,
-                video: VideoSettings, parallel: bool) -> int:
-    """Decode + encode every camera stream (in parallel threads or one after another); returns frames."""
+                video: VideoSettings) -> int:
+    """Decode + encode every camera stream, one camera after the other; returns the frames written."""
     workdir.mkdir(parents=True, exist_ok=True)
-    args = [(j[0], j[1], workdir / f"cam{i}.mp4", fps, video, j[2]) for i, j in enumerate(jobs)]
-    if parallel:
-        threads = [threading.Thread(target=_encode_camera, args=a) for a in args]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-    else:
-        for a in args:
-            _encode_camera(*a)
+    for i, (payloads, ordinals, size) in enumerate(jobs):
+        _encode_camera(payloads, ordinals, workdir / f"cam{i}.mp4", fps, video, size)
     return sum(len(j[1]) for j in jobs)
 
 
