@@ -85,12 +85,13 @@ def _offline(cfg: LoopConfig, echo: Callable[[str], None]) -> int:
     assert cfg.dataset is not None and cfg.pairs_round is not None and cfg.init is not None  # LoopConfig checks
     torch.set_num_threads(cfg.torch_threads)
     dist = setup()
-    ckpt, _sizes = offline_round(cfg.dataset, cfg.pairs_round, cfg.init, cfg.out, cfg.train,
-                                 reference=cfg.reference_ckpt, sft=cfg.sft_dataset, dist=dist,
-                                 echo=echo if dist.is_main else (lambda _m: None))
+    res = offline_round(cfg.dataset, cfg.pairs_round, cfg.init, cfg.out, cfg.train, reference=cfg.reference_ckpt,
+                        sft=cfg.sft_dataset, dist=dist, echo=echo if dist.is_main else (lambda _m: None),
+                        overwrite=cfg.overwrite)
     if dist.is_main:
-        plot_rewards(cfg.out / "metrics.jsonl", cfg.out / "rewards.png")
-        echo(f"checkpoint: {ckpt}")
+        if not res.finished_before:
+            plot_rewards(cfg.out / "metrics.jsonl", cfg.out / "rewards.png")
+        echo(f"checkpoint: {res.checkpoint}")
     return 0
 
 

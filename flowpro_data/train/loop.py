@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import json
 import logging
+import shutil
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -34,10 +36,11 @@ import torch
 
 from flowpro_data.cli_config import option, parse_size
 from flowpro_data.dataset import is_dataset, pairs_path
-from flowpro_data.errors import DatasetError, FlowproError, NoInterventionsError, UsageError
+from flowpro_data.errors import DatasetError, NoInterventionsError, UsageError
+from flowpro_data.keys import INFO_PATH
 from flowpro_data.recipe import Recipe, load_recipe
 from flowpro_data.sim.render import CAMERAS
-from flowpro_data.train.checkpoint import load_checkpoint, save_checkpoint
+from flowpro_data.train.checkpoint import WEIGHTS, is_checkpoint, load_checkpoint, save_checkpoint
 from flowpro_data.train.data import (
     CameraInput,
     demonstration_tuples,
@@ -49,7 +52,7 @@ from flowpro_data.train.distributed import Dist
 from flowpro_data.train.objective import method_spec
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 from flowpro_data.train.rollout import ChunkPolicy, evaluate
-from flowpro_data.train.trainer import TrainConfig, TupleSet, train_round
+from flowpro_data.train.trainer import TrainConfig, TupleSet, config_json, train_round
 
 log = logging.getLogger(__name__)
 
@@ -385,37 +388,159 @@ def _jsonable(cfg: LoopConfig) -> dict[str, object]:
     return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
 
 
+RUN_FILE = "run.json"
+"""What an offline run was started with (``offline_identity``): a rerun compares itself with it."""
+RUN_OUTPUTS = (RUN_FILE, "checkpoint", "train_state", "metrics.jsonl", "rewards.png")
+"""Everything an offline run writes under --out (``--overwrite`` removes these, and nothing else)."""
+
+
+@dataclass(frozen=True)
+class OfflineResult:
+    checkpoint: Path
+    sizes: dict[str, int]
+    """Tuples per buffer ({} when the run had finished already)."""
+    finished_before: bool = False
+    """The run had finished with the same data, init and settings: nothing was done."""
+
+
+def _sha256(path: Path | None) -> str | None:
+    if path is None or not path.is_file():
+        return None
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def offline_identity(dataset: Path, round_k: int, init: Path, tcfg: TrainConfig, reference: Path | None,
+                     sft: Path | None) -> dict[str, Any]:
+    """What decides an offline run's result: the data (paths and the pairs file's content), the starting and
+    reference weights (content), and every training setting."""
+    return {"dataset": str(dataset.resolve()), "pairs_round": round_k,
+            "pairs_sha256": _sha256(pairs_path(dataset, round_k)),
+            "init": str(init.resolve()), "init_sha256": _sha256(init / WEIGHTS),
+            "reference": str(reference.resolve()) if reference else None,
+            "reference_sha256": _sha256(reference / WEIGHTS) if reference else None,
+            "sft": str(sft.resolve()) if sft else None,
+            "sft_info_sha256": _sha256(sft / INFO_PATH) if sft else None,
+            "train": json.loads(config_json(tcfg))}
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def identity_differences(stored: dict[str, Any], now: dict[str, Any]) -> list[str]:
+    """``key: stored -> now`` for every value that differs (content hashes shortened)."""
+    a, b = _flat(stored), _flat(now)
+
+    def show(key: str, v: Any) -> str:
+        return f"{v[:12]}..." if key.endswith("sha256") and isinstance(v, str) else json.dumps(v)
+
+    return [f"{k}: {show(k, a.get(k))} -> {show(k, b.get(k))}" for k in sorted(a.keys() | b.keys())
+            if a.get(k) != b.get(k)]
+
+
+def _check_offline_out(out: Path, identity: dict[str, Any], overwrite: bool) -> bool:
+    """Whether the run in ``out`` finished already with this identity; refuses (UsageError) a run of other
+    data, init or settings, or files of a run that did not record one, unless ``overwrite``."""
+    present = [n for n in RUN_OUTPUTS if (out / n).exists()]
+    if overwrite or not present:
+        return False
+    run_file = out / RUN_FILE
+    if not run_file.exists():
+        raise UsageError(f"{out} holds {', '.join(present)} but no {RUN_FILE} (an older or another kind of run): "
+                         "use another --out, or pass --overwrite to replace them")
+    try:
+        stored = json.loads(run_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UsageError(f"{run_file} is unreadable ({exc}): pass --overwrite to start the run afresh") from None
+    diffs = identity_differences(stored if isinstance(stored, dict) else {}, identity)
+    if diffs:
+        raise UsageError(f"{out} holds a run of other data, init or settings ({'; '.join(diffs)}): use another "
+                         "--out, or pass --overwrite to start it afresh")
+    return is_checkpoint(out / "checkpoint")
+
+
 def offline_round(dataset: Path, round_k: int, init: Path, out: Path, tcfg: TrainConfig, *,
                   reference: Path | None = None, sft: Path | None = None, dist: Dist | None = None,
-                  echo: Callable[[str], None] = print) -> tuple[Path, dict[str, int]]:
+                  echo: Callable[[str], None] = print, overwrite: bool = False) -> OfflineResult:
     """Fine-tune ``init`` on round ``round_k`` of an existing dataset's pairs (real-robot data): the
-    ``--dataset D --pairs-round K --init CKPT`` mode. Returns the new checkpoint and the buffer sizes."""
+    ``--dataset D --pairs-round K --init CKPT`` mode.
+
+    ``out`` records what the run was started with (run.json): a rerun of a finished run does nothing and
+    says so, an interrupted one resumes, and one of other data, init or settings is refused with the
+    differences listed; ``overwrite`` replaces the run's files (only those) and starts afresh."""
     dist = dist or Dist()
     policy, meta = load_checkpoint(init)
+    identity = offline_identity(dataset, round_k, init, tcfg, reference, sft)
+    ckpt = out / "checkpoint"
+    if _check_offline_out(out, identity, overwrite):
+        echo(f"{out} is finished already (same data, init, method and settings): nothing to do; "
+             "pass --overwrite to train it again")
+        return OfflineResult(ckpt, {}, finished_before=True)
     corrections_only = method_spec(tcfg.method).corrections_only
     sft_frames = read_policy_frames(sft) if sft is not None else None
     vision = CameraInput(policy.cfg.camera, policy.cfg.image_size) if policy.cfg.camera else None
     buffers = round_buffers(dataset, round_k, corrections_only=corrections_only, sft_frames=sft_frames,
                             vision=vision)
-    width = next(iter(buffers.values())).state.shape[1]
-    if width != policy.cfg.state_dim:
-        raise FlowproError(f"{init} takes a {policy.cfg.state_dim}-dim input but {dataset}'s frames give {width} "
-                           "(observation.state + observation.environment_state)")
+    check_tuples_fit(policy, buffers, init, pairs_path(dataset, round_k))
     ref = None
     if method_spec(tcfg.method).needs_reference:
         ref = copy.deepcopy(policy) if reference is None else load_checkpoint(reference)[0]
         ref.requires_grad_(False).eval()
+        if reference is not None:
+            check_same_shapes(policy, ref, init, reference)
     sizes = {b: len(v) for b, v in buffers.items()}
+    if dist.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        if overwrite:
+            for name in RUN_OUTPUTS:
+                target = out / name
+                shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
+        (out / RUN_FILE).write_text(json.dumps(identity, indent=1))
+    dist.barrier()
     echo(f"round {round_k}: {tcfg.method} on {', '.join(f'{b} {n}' for b, n in sizes.items())} tuples")
-    out.mkdir(parents=True, exist_ok=True)
     train_round(policy, ref, buffers, round_k, tcfg, metrics_path=out / "metrics.jsonl",
                 state_dir=out / "train_state", dist=dist)
-    ckpt = out / "checkpoint"
     if dist.is_main:
         save_checkpoint(policy, ckpt, {"round": round_k, "method": tcfg.method, "init": str(init),
                                        "dataset": str(dataset), "processes": dist.world, "parent": meta})
     dist.barrier()
-    return ckpt, sizes
+    return OfflineResult(ckpt, sizes)
+
+
+def check_tuples_fit(policy: FlowPolicy, buffers: dict[str, TupleSet], init: Path, pairs: Path) -> None:
+    """The tuples' state width, chunk length (horizon) and action width must be the policy's."""
+    first = next((v for v in buffers.values() if len(v)), None)
+    if first is None:
+        return
+    width = first.state.shape[1]
+    if width != policy.cfg.state_dim:
+        raise DatasetError(f"{init} takes a {policy.cfg.state_dim}-dim input but {pairs.parent.parent}'s frames "
+                           f"give {width} (observation.state + observation.environment_state)")
+    horizon, action_dim = first.chosen.shape[1:]
+    if (horizon, action_dim) != (policy.cfg.horizon, policy.cfg.action_dim):
+        raise DatasetError(f"{init} predicts chunks of {policy.cfg.horizon} steps x {policy.cfg.action_dim} "
+                           f"actions but {pairs} holds chunks of {horizon} x {action_dim}: rebuild the pairs with "
+                           f"flowpro-build-pairs --horizon {policy.cfg.horizon} --overwrite, or start from a "
+                           "checkpoint with that horizon")
+
+
+def check_same_shapes(policy: FlowPolicy, ref: FlowPolicy, init: Path, reference: Path) -> None:
+    """The reference must score the same chunks as the policy: same input, horizon and action width."""
+    a, b = policy.cfg, ref.cfg
+    if (a.state_dim, a.horizon, a.action_dim) != (b.state_dim, b.horizon, b.action_dim):
+        raise DatasetError(f"--reference-ckpt {reference} takes {b.state_dim} inputs and predicts {b.horizon} x "
+                           f"{b.action_dim} chunks, but {init} takes {a.state_dim} and predicts {a.horizon} x "
+                           f"{a.action_dim}")
 
 
 def success_table(records: list[RoundRecord]) -> str:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
@@ -176,6 +177,10 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
             sampler.load_state_dict(saved["sampler"])
             first_step = int(saved["step"])
             result = RoundResult(saved["losses"], saved["r_w"], saved["r_l"])
+            if first_step >= cfg.steps:  # the round finished (its last save follows the sampler's reset)
+                return result
+    if metrics_path is not None and dist.is_main:
+        drop_metrics_from(metrics_path, round_k, first_step)
     good = _snapshot(policy)
 
     def save(step: int) -> None:
@@ -233,6 +238,29 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
     done = cfg.steps - first_step
     result.tuples_per_s = done * cfg.batch_size / result.seconds if result.seconds > 0 else 0.0
     return result
+
+
+def drop_metrics_from(path: Path, round_k: int, step: int) -> int:
+    """Remove the rows of round ``round_k`` from ``step`` on from the metrics file ``path`` (and a line cut
+    short by a crash), so that a resumed round appends its steps once. Returns how many rows went."""
+    if not path.exists():
+        return 0
+    kept, dropped = [], 0
+    for line in path.read_text().splitlines(keepends=True):
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            dropped += 1
+            continue
+        if isinstance(row, dict) and row.get("round") == round_k and int(row.get("step", -1)) >= step:
+            dropped += 1
+            continue
+        kept.append(line if line.endswith("\n") else line + "\n")
+    if dropped:
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, path)
+    return dropped
 
 
 def config_json(cfg: TrainConfig) -> str:
