@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 import torch
 
-from flowpro_data.errors import DatasetError
+from flowpro_data.errors import CheckpointError, DatasetError
 from flowpro_data.train.checkpoint import load_checkpoint, save_checkpoint
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 
@@ -38,3 +41,75 @@ def test_not_a_checkpoint(tmp_path: Path) -> None:
     expected = r"is not a flowpro checkpoint: it needs model\.safetensors and config\.json"
     with pytest.raises(DatasetError, match=expected):
         load_checkpoint(tmp_path)
+
+
+# ---------------------------------------------------------------------------------------- damaged checkpoints
+SMALL = PolicyConfig(state_dim=6, action_dim=4, horizon=8, hidden=16, depth=2, n_execute=4)
+
+
+def small_checkpoint(path: Path) -> Path:
+    torch.manual_seed(0)
+    return save_checkpoint(FlowPolicy(SMALL), path, extra={"round": 1})
+
+
+def test_truncated_weights_are_named(tmp_path: Path) -> None:
+    ckpt = small_checkpoint(tmp_path / "c")
+    weights = ckpt / "model.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match=rf"{weights}: truncated: its header declares {len(data)} bytes, the "
+                                              rf"file holds {len(data) // 2}"):
+        load_checkpoint(ckpt)
+    weights.write_bytes(data[:5])
+    with pytest.raises(CheckpointError, match="not a safetensors file or truncated"):
+        load_checkpoint(ckpt)
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda text: text[: len(text) // 2], "config.json: not readable JSON"),
+    (lambda text: "[1, 2]", 'expected a JSON object with a "policy" object'),
+    (lambda text: text.replace('"hidden": 16', '"hidden": 16, "width": 3'), r"invalid policy settings \(.*'width'"),
+    (lambda text: text.replace('"hidden": 16', '"hidden": 0'), "invalid policy settings .*hidden must be >= 1"),
+    (lambda text: text.replace('"hidden": 16', '"hidden": 30000'),
+     r"model.safetensors does not match config.json \(encoder.0.weight: the file holds \[16, 6\], config.json asks "
+     r"for \[30000, 6\]; "),
+])
+def test_edited_config_is_explained(tmp_path: Path, edit, message: str) -> None:  # type: ignore[no-untyped-def]
+    ckpt = small_checkpoint(tmp_path / "c")
+    config = ckpt / "config.json"
+    config.write_text(edit(config.read_text()))
+    with pytest.raises(CheckpointError, match=message):
+        load_checkpoint(ckpt)
+
+
+def test_an_edited_size_allocates_nothing(tmp_path: Path) -> None:
+    """hidden=12000 would be a 1.7 GB model: the check against the file's header comes first (peak RSS of a
+    fresh process that tries to load it)."""
+    ckpt = small_checkpoint(tmp_path / "c")
+    config = ckpt / "config.json"
+    config.write_text(config.read_text().replace('"hidden": 16', '"hidden": 12000'))
+    script = ("import resource, sys\nfrom pathlib import Path\nfrom flowpro_data.errors import CheckpointError\n"
+              "from flowpro_data.train.checkpoint import load_checkpoint\n"
+              "try:\n    load_checkpoint(Path(sys.argv[1]))\nexcept CheckpointError:\n    pass\n"
+              "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    res = subprocess.run([sys.executable, "-c", script, str(ckpt)], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert int(res.stdout.split()[-1]) * 1024 < 1.0e9  # the model alone would take 1.7e9 bytes
+
+
+def test_truncated_training_state_is_named(tmp_path: Path) -> None:
+    from flowpro_data.train.checkpoint import load_train_state, save_train_state
+
+    policy = FlowPolicy(SMALL)
+    opt = torch.optim.AdamW(policy.parameters())
+    save_train_state(tmp_path / "s", policy, opt, {"step": 3, "sampler": {}, "config": {}})
+    state = tmp_path / "s" / "train_state.safetensors"
+    state.write_bytes(state.read_bytes()[:-100])
+    with pytest.raises(CheckpointError, match=rf"{state}: truncated.*remove {tmp_path / 's'} to train the round "
+                                              "from its start"):
+        load_train_state(tmp_path / "s", policy, opt)
+    save_train_state(tmp_path / "s", policy, opt, {"step": 3, "sampler": {}, "config": {}})
+    (tmp_path / "s" / "train_state.json").write_text("{")
+    with pytest.raises(CheckpointError, match=r"train_state\.json: not readable JSON"):
+        load_train_state(tmp_path / "s", policy, opt)

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -14,7 +16,9 @@ import torch
 from safetensors.torch import load_file
 from train_fixtures import MiniPipeline
 
+from flowpro_data.train.checkpoint import load_checkpoint, save_checkpoint
 from flowpro_data.train.cli import main
+from flowpro_data.train.policy import FlowPolicy
 
 OFFLINE = ["--pairs-round", "1", "--method", "rpro", "--steps", "6", "--batch-size", "8", "--seed", "3", "-q"]
 
@@ -101,3 +105,23 @@ def test_simulator_mode_runs_round_0_and_a_round_then_resumes(tmp_path: Path,
         return [ln for ln in text.splitlines() if ln.split()[:2] in (["0", "sft"], ["1", "rpro"])]
 
     assert len(table(first)) == 2 and table(again) == table(first)  # the same evaluation table
+
+
+def test_horizon_mismatch_and_a_damaged_init_are_explained(mini: MiniPipeline, tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    policy, _ = load_checkpoint(mini.sft_ckpt)
+    short = save_checkpoint(FlowPolicy(replace(policy.cfg, horizon=20)), tmp_path / "h20")
+    argv = ["--dataset", str(mini.rollouts), "--out", str(tmp_path / "run"), *OFFLINE]
+    assert main([*argv, "--init", str(short)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"flowpro-train: error: {short} predicts chunks of 20 steps x 12 actions but "
+                          f"{mini.rollouts / 'pairs' / 'round-001.parquet'} holds chunks of 30 x 12: rebuild the "
+                          "pairs with flowpro-build-pairs --horizon 20")
+    cut = tmp_path / "cut"
+    shutil.copytree(mini.sft_ckpt, cut)
+    data = (cut / "model.safetensors").read_bytes()
+    (cut / "model.safetensors").write_bytes(data[:-1000])
+    assert main([*argv, "--init", str(cut)]) == 2
+    err = capsys.readouterr().err
+    assert f"{cut / 'model.safetensors'}: truncated" in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists()
