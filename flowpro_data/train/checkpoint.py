@@ -75,7 +75,7 @@ def load_train_state(path: Path, policy: FlowPolicy, optimizer: torch.optim.Opti
     meta = _read_json(path / TRAIN_STATE_JSON, fix)
     header = safetensors_header(path / TRAIN_STATE_WEIGHTS, fix)
     expected = {f"model.{k}": tuple(v.shape) for k, v in policy.state_dict().items()}
-    _check_shapes(path / TRAIN_STATE_WEIGHTS, expected, header, "the policy", fix, allow_extra=True)
+    _check_shapes(path / TRAIN_STATE_WEIGHTS, expected, header, "the policy being trained", fix, allow_extra=True)
     if not isinstance(meta, dict) or not {"param_groups", "step", "sampler", "config"} <= meta.keys():
         raise CheckpointError(f"{path / TRAIN_STATE_JSON}: not a flowpro training state (it needs param_groups, "
                               f"step, sampler and config); {fix}")
@@ -121,7 +121,7 @@ def load_checkpoint(path: Path) -> tuple[FlowPolicy, dict[str, Any]]:
     with torch.device("meta"):
         skeleton = FlowPolicy(cfg)
     _check_shapes(path / WEIGHTS, {k: tuple(v.shape) for k, v in skeleton.state_dict().items()}, header,
-                  f"the policy {CONFIG} describes", fix)
+                  CONFIG, fix)
     policy = FlowPolicy(cfg)
     policy.load_state_dict(_load_tensors(path / WEIGHTS, fix))
     training = meta.get("training", {})
@@ -165,7 +165,7 @@ def safetensors_header(path: Path, fix: str) -> dict[str, tuple[int, ...]]:
 def _check_shapes(path: Path, expected: dict[str, tuple[int, ...]], found: dict[str, tuple[int, ...]], what: str,
                   fix: str, allow_extra: bool = False) -> None:
     problems = [f"{k} missing" for k in expected if k not in found]
-    problems += [f"{k}: {what} needs {list(expected[k])}, the file holds {list(found[k])}" for k in expected
+    problems += [f"{k}: the file holds {list(found[k])}, {what} asks for {list(expected[k])}" for k in expected
                  if k in found and found[k] != expected[k]]
     if not allow_extra:
         problems += [f"{k} unexpected" for k in found if k not in expected]
