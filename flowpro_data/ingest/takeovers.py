@@ -20,9 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-PHASE_AUTONOMOUS = 0
-PHASE_NEGATIVE = 1
-PHASE_CORRECTION = 2
+from flowpro_data.keys import PHASE_AUTONOMOUS, PHASE_CORRECTION, PHASE_ROLLED_BACK
 
 
 @dataclass(frozen=True)
@@ -82,7 +80,7 @@ def split_episode(operator_mask: np.ndarray, negative_frames: int) -> EpisodeSpl
     for k, (a, b) in enumerate(runs):
         first = max(previous_last + 1, a - negative_frames)
         takeovers.append(Takeover(first, a, b))
-        phase[first:a] = PHASE_NEGATIVE
+        phase[first:a] = PHASE_ROLLED_BACK
         phase[a:b + 1] = PHASE_CORRECTION
         which[first:b + 1] = k
         previous_last = b
