@@ -41,7 +41,7 @@ class Limits:
 
 @dataclass(frozen=True)
 class VideoSettings:
-    """Video codec settings; the defaults are lerobot 0.6's (AV1 via SVT-AV1, CRF 30, preset 12, GOP 2)."""
+    """Video codec settings; the defaults are lerobot's (0.6 and 0.7.1: AV1 via SVT-AV1, CRF 30, preset 12, GOP 2)."""
 
     codec: str = "libsvtav1"
     crf: float = 30
