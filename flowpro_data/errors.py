@@ -79,6 +79,8 @@ def clip(value: object, limit: int = QUOTE_LIMIT) -> str:
     if len(text) <= limit:
         return text
     return f"{text[:limit]}... ({len(text)} characters in all)"
+
+
 class NoInterventionsError(DatasetError):
     """A dataset holds no interventions, so no preference pairs can be built from it (a training round
     whose operator never intervened trains on earlier rounds and the SFT data instead)."""

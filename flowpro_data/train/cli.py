@@ -9,8 +9,9 @@ from collections.abc import Callable
 from flowpro_data.cli_config import ConfigParser, run_cli
 from flowpro_data.console import setup_logging
 from flowpro_data.train.loop import LoopConfig
+from flowpro_data.train.objective import METHODS
 
-DESCRIPTION = """\
+DESCRIPTION = f"""\
 Fine-tune a flow-matching action policy on intervention-and-rollback data (RPRO: FlowPRO, arXiv 2606.05468).
 
 Simulator mode (default): round 0 records expert demonstrations with the built-in simulator and trains
@@ -20,11 +21,12 @@ success rate in- and out-of-distribution. Every stage is skipped when its output
 rerun resumes; training resumes mid-round from its saved state.
 
 Offline mode (--dataset D --pairs-round K --init CKPT): one round of fine-tuning on the pairs
-D/pairs/round-KKK.parquet of an existing dataset (a real robot's), starting from CKPT.
+D/pairs/round-KKK.parquet of an existing dataset (a real robot's), starting from CKPT. RUN/run.json
+records the data, init and settings: rerunning a finished run does nothing (and says so), an interrupted
+one resumes, and a rerun with other data, init, method or settings is refused with the differences
+listed (--overwrite starts it afresh, replacing only the run's own files).
 
-Methods: sft (behaviour cloning on every chosen chunk), dagger (behaviour cloning on the operator's
-corrections and the demonstrations only), dpo (Flow-DPO), dpo_sft, pro (PRO without SFT), rpro
-(lambda_PRO * L_PRO + lambda_SFT * L_SFT). beta is not published and decides a lot: sweep it
+Methods (--method): {", ".join(METHODS)}. beta decides a lot: sweep it per method
 (bench/train/ablation.py does).
 
 Offline mode runs unchanged data-parallel under `accelerate launch --multi_gpu --num_processes N -m

@@ -30,7 +30,7 @@ import shutil
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import torch
 
@@ -146,7 +146,8 @@ class LoopConfig:
     machine made a step 9x slower (measured: 53 ms vs 484 ms)."""
 
     def __post_init__(self) -> None:
-        problems = []
+        problems = [] if self.reference in get_args(Reference) else \
+            [f"reference {self.reference!r} (valid: {', '.join(get_args(Reference))})"]
         for name in ("rounds", "expert_episodes", "rollout_episodes", "sft_steps", "stride", "sft_k_draws",
                      "hidden", "depth", "n_execute", "workers", "torch_threads"):
             if getattr(self, name) < (0 if name == "rounds" else 1):
