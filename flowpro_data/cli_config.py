@@ -309,6 +309,17 @@ def parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def comma_separated[V](kind: Callable[[str], V]) -> Callable[[str], tuple[V, ...]]:
+    """A parse function for one argument holding a list: '0,1,2' -> (0, 1, 2)."""
+    def parse(text: str) -> tuple[V, ...]:
+        try:
+            return tuple(kind(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            raise UsageError(f"expected a comma-separated list, found {text!r}") from None
+
+    return parse
+
+
 def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     """Nested dicts: ``over`` wins, sub-dicts merge."""
     out = dict(base)

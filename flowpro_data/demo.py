@@ -16,8 +16,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from flowpro_data.cli_config import run_cli
 from flowpro_data.console import setup_logging
-from flowpro_data.errors import FlowproError
 from flowpro_data.ingest.run import IngestConfig, run_ingest
 from flowpro_data.sim.cli import main as sim_main
 from flowpro_data.train.loop import LoopConfig
@@ -43,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging()
+    return run_cli("demo", lambda: _demo(args))
+
+
+def _demo(args: argparse.Namespace) -> int:
     out: Path = args.out
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
@@ -53,21 +57,17 @@ def main(argv: list[str] | None = None) -> int:
     if sim_main(["--out", str(out / "logs" / "expert"), "--mode", "expert", "--sessions", "1", *common]) != 0:
         return 2
     reports = {}
-    try:
-        for step, (name, logs) in enumerate([("rollouts", "rollouts"), ("sft", "expert")], start=2):
-            print(f"[{step}/6] ingesting {logs} logs -> {out / 'datasets' / name}")
-            reports[name] = run_ingest(IngestConfig(inputs=(str(out / "logs" / logs),), out=out / "datasets" / name,
-                                                    recipe="sim_bimanual", workers=2,
-                                                    report=out / "datasets" / f"{name}.ingest-report.json"))
-        print(f"[4/6] building round-1 pairs -> {out / 'datasets' / 'rollouts' / 'pairs'}")
-        from flowpro_data.pairs.build import BuildConfig, build_pairs
-        from flowpro_data.recipe import load_recipe
+    for step, (name, logs) in enumerate([("rollouts", "rollouts"), ("sft", "expert")], start=2):
+        print(f"[{step}/6] ingesting {logs} logs -> {out / 'datasets' / name}")
+        reports[name] = run_ingest(IngestConfig(inputs=(str(out / "logs" / logs),), out=out / "datasets" / name,
+                                                recipe="sim_bimanual", workers=2,
+                                                report=out / "datasets" / f"{name}.ingest-report.json"))
+    print(f"[4/6] building round-1 pairs -> {out / 'datasets' / 'rollouts' / 'pairs'}")
+    from flowpro_data.pairs.build import BuildConfig, build_pairs
+    from flowpro_data.recipe import load_recipe
 
-        pairs = build_pairs(BuildConfig(dataset=out / "datasets" / "rollouts", round=1,
-                                        recipe=load_recipe("sim_bimanual"), sft=out / "datasets" / "sft", stride=2))
-    except FlowproError as exc:
-        print(f"demo: error: {exc}", file=sys.stderr)
-        return 2
+    pairs = build_pairs(BuildConfig(dataset=out / "datasets" / "rollouts", round=1,
+                                    recipe=load_recipe("sim_bimanual"), sft=out / "datasets" / "sft", stride=2))
     rrd = out / "pairs.rrd"
     print(f"[5/6] writing a Rerun recording of the first preference pair -> {rrd}")
     from flowpro_data.view.cli import main as view_main
@@ -82,11 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         from flowpro_data.train.loop import SimLoop, success_table
         from flowpro_data.train.plots import plot_rewards
 
-        try:
-            records = SimLoop(replace(DEMO_TRAINING, out=out / "train", seed=args.seed)).run()
-        except FlowproError as exc:
-            print(f"demo: error: {exc}", file=sys.stderr)
-            return 2
+        records = SimLoop(replace(DEMO_TRAINING, out=out / "train", seed=args.seed)).run()
         plot_rewards(out / "train" / "metrics.jsonl", out / "train" / "rewards.png")
         print("\n== evaluation (success over unassisted episodes, fixed placements) ==\n" + success_table(records))
     print(f"\ndone in {time.perf_counter() - t0:.0f} s. Datasets (LeRobot v3.0): {out / 'datasets'}/rollouts, "

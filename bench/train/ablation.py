@@ -20,17 +20,17 @@ interrupted ablation continues where it stopped. Results: <out>/results.json, re
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from flowpro_data.cli_config import ConfigParser, comma_separated, option
 from flowpro_data.train.loop import LoopConfig, round_dir
 from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS, LossWeights
 from flowpro_data.train.stats import cmh_one_sided
@@ -40,40 +40,48 @@ ROOT = Path(__file__).resolve().parents[2]
 """The repository root (where bench/_work/ and the results live)."""
 
 
+def _ints(default: tuple[int, ...]) -> Any:
+    return option(default, parse=comma_separated(int), metavar="N,N,...")
+
+
 @dataclass(frozen=True)
 class AblationArgs:
     """Scale of the ablation (defaults sized for 2 CPU cores; the paper's is far larger)."""
 
     out: Path = ROOT / "bench" / "_work" / "ablation"
-    seeds: tuple[int, ...] = (0, 1, 2)
+    """Where the runs, results.json and the tables go."""
+    seeds: tuple[int, ...] = _ints((0, 1, 2))
+    """Reported seeds (default 0,1,2)."""
     validation_seed: int = 100
-    methods: tuple[str, ...] = METHODS
-    betas: tuple[float, ...] = (1.0, 10.0, 100.0)
+    """The seed of the beta sweep (not a reported seed)."""
+    methods: tuple[str, ...] = option(METHODS, parse=comma_separated(str), metavar="M,M,...")
+    """Methods to compare (default: every method of objective.METHOD_TABLE)."""
+    betas: tuple[float, ...] = option((1.0, 10.0, 100.0), parse=comma_separated(float), metavar="B,B,...")
+    """betas of the sweep (default 1,10,100)."""
     sweep_rounds: int = 1
+    """Rounds of each sweep run."""
     rounds: int = 3
+    """Rounds of each reported run."""
     expert_episodes: int = 40
+    """Demonstrations for round 0."""
     rollout_episodes: int = 10
+    """Policy rollouts per round."""
     eval_episodes: int = 20
+    """Evaluation episodes per split after every round."""
     sft_steps: int = 4000
+    """Steps of round 0 (SFT)."""
     round_steps: int = 600
+    """Steps of every later round."""
     batch_size: int = 64
+    """Global batch."""
     stride: int = 2
+    """Pair every stride-th state."""
     jobs: int = 2
+    """Runs at a time (one process and one torch thread each)."""
 
 
 def parse_args(argv: list[str] | None = None) -> AblationArgs:
-    d = AblationArgs()
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in fields(AblationArgs):
-        default = getattr(d, f.name)
-        if isinstance(default, tuple):
-            kind = type(default[0])
-            p.add_argument(f"--{f.name.replace('_', '-')}", type=lambda s, k=kind: tuple(k(x) for x in s.split(",")),
-                           default=default, help=f"comma-separated (default {','.join(map(str, default))})")
-        else:
-            p.add_argument(f"--{f.name.replace('_', '-')}", type=type(default), default=default,
-                           help=f"(default {default})")
-    return AblationArgs(**vars(p.parse_args(argv)))
+    return ConfigParser(AblationArgs, prog="python -m bench.train.ablation", description=__doc__).parse(argv)[0]
 
 
 def _run(cfg: LoopConfig) -> dict[str, Any]:
