@@ -18,6 +18,7 @@ from pathlib import Path
 
 from flowpro_data.cli_config import run_cli
 from flowpro_data.console import setup_logging
+from flowpro_data.errors import UsageError
 from flowpro_data.ingest.run import IngestConfig, run_ingest
 from flowpro_data.sim.cli import main as sim_main
 from flowpro_data.train.loop import LoopConfig
@@ -28,11 +29,32 @@ DEMO_TRAINING = LoopConfig(out=Path("demo_out/train"), rounds=1, expert_episodes
                            train=TrainConfig(method="rpro", steps=500, batch_size=128))
 """The training part of the demo: a small version of the ablation's protocol (bench/train/ablation.py)."""
 
+DEMO_MARKER = ".flowpro-demo"
+"""The file that marks a directory as a demo's own output, so a rerun may replace it."""
+
+
+def clear_demo_dir(out: Path) -> None:
+    """Empty ``out`` for a new demo run, refusing to touch anything the demo did not write.
+
+    A missing or empty directory is fine; one holding the marker of an earlier demo run is removed;
+    anything else (a home directory, a dataset, a typo) is refused, so ``--out`` can never delete a user's files.
+    """
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file, not a directory; choose another --out")
+    if out.is_dir() and any(out.iterdir()):
+        if not (out / DEMO_MARKER).is_file():
+            raise UsageError(f"--out {out} is not empty and was not written by the demo (no {DEMO_MARKER} in it); "
+                             "the demo replaces its output directory on each run, so choose a new or empty --out")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / DEMO_MARKER).write_text("written by python -m flowpro_data.demo; replaced on each run\n")
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m flowpro_data.demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", type=Path, default=Path("demo_out"), help="demo directory (replaced on each run)")
+    p.add_argument("--out", type=Path, default=Path("demo_out"),
+                   help="demo directory: new or empty, or an earlier demo's output (which is replaced)")
     p.add_argument("--sessions", type=int, default=2, help="rollout sessions to record (default 2)")
     p.add_argument("--episodes", type=int, default=3, help="episodes per session (default 3)")
     p.add_argument("--seed", type=int, default=0)
@@ -48,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     out: Path = args.out
-    shutil.rmtree(out, ignore_errors=True)
+    clear_demo_dir(out)
     t0 = time.perf_counter()
     common = ["--episodes", str(args.episodes), "--seed", str(args.seed), "-q"]
     print(f"[1/6] simulating {args.sessions} rollout session(s) and 1 expert session -> {out / 'logs'}")
