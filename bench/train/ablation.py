@@ -47,7 +47,9 @@ class AblationArgs:
     seeds: tuple[int, ...] = (0, 1, 2)
     validation_seed: int = 100
     methods: tuple[str, ...] = METHODS
-    betas: tuple[float, ...] = (1.0, 10.0, 100.0)
+    betas: tuple[float, ...] = (1.0, 10.0, 100.0, 360.0, 3600.0, 36000.0)
+    """Our beta is the paper's divided by H x A = 360 (a mean over the chunk's entries against its sum): the
+    old grid 1, 10, 100 and the same values in the paper's units (x 360)."""
     sweep_rounds: int = 1
     rounds: int = 3
     expert_episodes: int = 40

@@ -1,24 +1,27 @@
 """Cost of one optimisation step per method, in one run: RPRO against an SFT step of as many action chunks.
 
-The issue's target: with the observation encoder run once per tuple, identical tuples taking one chunk
-pass and the reference's losses cached, an RPRO step costs at most 1.2x an SFT step that processes the
-same number of action chunks. Measured here with the compact head at the simulator's shapes (state 17 =
-12 joints + 5 cube values, chunk 30 x 12, hidden 256, K = 4 draws), on random tensors of those shapes
-(the cost does not depend on the values):
+The target (issue 10): with (t, eps) drawn anew at every step and the frozen reference's losses computed
+on the fly under no_grad on the same draws, an RPRO step costs at most 1.3x an SFT step that processes the
+same number of action chunks. A step here is what ``trainer.train_round`` does per step: draw (t, eps),
+the reference's pass (preference methods), the policy's loss, backward, AdamW. Measured with the compact
+head at the simulator's shapes (state 17 = 12 joints + 5 cube values, chunk 30 x 12, hidden 256, K = 4
+draws), on random tensors of those shapes (the cost does not depend on the values):
 
-- "RPRO, B preference tuples" processes 2B chunks (chosen + rejected);
+- "RPRO, B preference tuples" processes 2B chunks (chosen + rejected) in the policy and in the reference;
 - "SFT, 2B tuples" processes 2B chunks;
 - and, for throughput, every method on the same batch of B tuples with the round-1 mix
   (80 % current tuples, of which ``--pref-share`` are preferences, 20 % SFT).
 
 Steps alternate between the settings (round robin) so machine load drifts hit all of them alike.
 
-    .venv/bin/python bench/train/bench_step.py [--batch 64] [--steps 200]
+    PYTHONPATH=. .venv/bin/python bench/train/bench_step.py [--batch 64] [--steps 200]
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import json
 import statistics
 import sys
@@ -27,22 +30,38 @@ from pathlib import Path
 
 import torch
 
+from flowpro_data.train.objective import METHODS, LossWeights, TupleBatch, method_loss, method_spec, reference_losses
+from flowpro_data.train.policy import FlowPolicy, PolicyConfig
+from flowpro_data.train.trainer import step_draws
+
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-
-from flowpro_data.train.objective import METHODS, LossWeights, TupleBatch, method_loss  # noqa: E402
-from flowpro_data.train.policy import FlowPolicy, PolicyConfig  # noqa: E402
-
 S, H, A, K = 17, 30, 12, 4
 
 
 def make_batch(n: int, n_pref: int, g: torch.Generator) -> TupleBatch:
+    """n tuples, the first n_pref of them preferences; the draws and reference losses are filled per step."""
     identical = torch.ones(n, dtype=torch.bool)
     identical[:n_pref] = False
     chosen = torch.randn(n, H, A, generator=g)
     rejected = torch.where(identical[:, None, None], chosen, torch.randn(n, H, A, generator=g))
-    return TupleBatch(torch.randn(n, S, generator=g), chosen, rejected, identical, torch.rand(n, K, generator=g),
-                      torch.randn(n, K, H, A, generator=g), torch.rand(n, generator=g), torch.rand(n, generator=g))
+    full = torch.full((n,), H)
+    return TupleBatch(torch.randn(n, S, generator=g), chosen, rejected, identical, torch.empty(n, K),
+                      torch.empty(n, K, H, A), torch.zeros(n), torch.zeros(n), None, full, full)
+
+
+def train_step(policy: FlowPolicy, reference: FlowPolicy, opt: torch.optim.Optimizer, batch: TupleBatch,
+               method: str, weights: LossWeights, step: int) -> None:
+    """One step as the trainer takes it (see module docstring)."""
+    spec = method_spec(method)
+    t, eps = step_draws(0, step, len(batch.state), K, H, A)
+    batch = dataclasses.replace(batch, t=t, eps=eps)
+    if spec.needs_reference:
+        ref_w, ref_l = reference_losses(reference, batch, spec.uses_rejected)
+        batch = dataclasses.replace(batch, ref_w=ref_w, ref_l=ref_l)
+    out = method_loss(policy, batch, method, weights)
+    opt.zero_grad(set_to_none=True)
+    out.loss.backward()
+    opt.step()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     policy = FlowPolicy(PolicyConfig(state_dim=S, action_dim=A, horizon=H, relative_actions=True))
+    reference = copy.deepcopy(policy).requires_grad_(False).eval()
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
     g = torch.Generator().manual_seed(0)
     B = args.batch
@@ -70,10 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     for step in range(args.steps + 10):
         for name, (method, batch) in settings.items():
             t0 = time.perf_counter()
-            out = method_loss(policy, batch, method, weights)
-            opt.zero_grad(set_to_none=True)
-            out.loss.backward()
-            opt.step()
+            train_step(policy, reference, opt, batch, method, weights, step)
             if step >= 10:  # warm-up excluded
                 times[name].append(time.perf_counter() - t0)
     med = {k: statistics.median(v) for k, v in times.items()}
@@ -85,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"RPRO step ({B} preference tuples = {2 * B} chunks): {1e3 * med['rpro_B_preference']:.2f} ms; "
           f"SFT step ({2 * B} tuples = {2 * B} chunks): {1e3 * med['sft_2B_tuples']:.2f} ms; ratio {ratio:.2f} "
-          f"(target <= 1.2)")
+          f"(target <= 1.3)")
     print(f"throughput on a mixed batch of {B} ({n_pref_mixed} preference tuples), tuples/s: "
           + ", ".join(f"{m} {v:.0f}" for m, v in result["tuples_per_s_mixed"].items()))
     return 0

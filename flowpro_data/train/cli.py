@@ -41,13 +41,14 @@ examples:
 
 def build_parser() -> argparse.ArgumentParser:
     from flowpro_data.train.loop import LoopConfig
-    from flowpro_data.train.objective import METHODS
+    from flowpro_data.train.objective import DEFAULT_BETA, METHODS, methods_help
 
     d = LoopConfig(out=Path("."))
     p = argparse.ArgumentParser(prog="flowpro-train", description=DESCRIPTION, epilog=EXAMPLES,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True, help="run directory (created; a rerun resumes)")
-    p.add_argument("--method", choices=METHODS, default=d.method, help=f"training loss (default {d.method})")
+    p.add_argument("--method", choices=METHODS, default=d.method,
+                   help=f"training loss (default {d.method}): " + "; ".join(methods_help().splitlines()))
     p.add_argument("--recipe", default=str(d.recipe), help=f"recipe (default {d.recipe})")
     p.add_argument("--seed", type=int, default=d.seed)
     g = p.add_argument_group("simulator mode")
@@ -73,7 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=int, default=d.round_steps, help=f"steps per round (default {d.round_steps})")
     t.add_argument("--batch-size", type=int, default=d.batch_size, help=f"global batch (default {d.batch_size})")
     t.add_argument("--lr", type=float, default=d.lr, help=f"fine-tuning lr, cosine to lr/4 (default {d.lr})")
-    t.add_argument("--beta", type=float, default=d.beta, help=f"implicit-reward scale (default {d.beta})")
+    t.add_argument("--beta", type=float, default=d.beta,
+                   help=f"implicit-reward scale (default {DEFAULT_BETA:g} for every preference method); the loss is a "
+                   "mean over the chunk's H x A entries, so this beta is the paper's (a sum) divided by H x A")
     t.add_argument("--lambda-pro", type=float, default=d.lambda_pro)
     t.add_argument("--lambda-sft", type=float, default=d.lambda_sft)
     t.add_argument("--k-draws", type=int, default=d.k_draws, help=f"(t, eps) draws per tuple (default {d.k_draws})")

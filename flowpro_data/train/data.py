@@ -101,8 +101,9 @@ def _images(frames: PolicyFrames, episodes: np.ndarray, frame_index: np.ndarray,
 def demonstration_tuples(frames: PolicyFrames, horizon: int, stride: int = 1,
                          vision: CameraInput | None = None) -> TupleSet:
     """Identical tuples for every ``stride``-th frame: chosen = rejected = the next H actions (last one held
-    past the episode's end, the rule flowpro-build-pairs uses for SFT rows)."""
-    rows, chunks, eps, fis = [], [], [], []
+    past the episode's end, the rule flowpro-build-pairs uses for SFT rows), valid for the min(H, n - f)
+    steps that are real."""
+    rows, chunks, eps, fis, valid = [], [], [], [], []
     for ep, start in frames.episode_start.items():
         n = frames.episode_length[ep]
         for f in range(0, n, stride):
@@ -110,12 +111,14 @@ def demonstration_tuples(frames: PolicyFrames, horizon: int, stride: int = 1,
             eps.append(ep)
             fis.append(f)
             chunks.append(held_slice(frames.action, start + f, start + n - 1, horizon))
+            valid.append(min(horizon, n - f))
     if not rows:
         raise DatasetError(f"{frames.root} has no frames")
     chunk = torch.from_numpy(np.stack(chunks))
+    lengths = torch.tensor(valid, dtype=torch.int32)
     return TupleSet(torch.from_numpy(frames.state[np.asarray(rows)]), chunk, chunk.clone(),
                     torch.ones(len(rows), dtype=torch.bool),
-                    _images(frames, np.asarray(eps), np.asarray(fis), vision))
+                    _images(frames, np.asarray(eps), np.asarray(fis), vision), lengths, lengths.clone())
 
 
 def _chunks(column: pa.ChunkedArray, horizon: int, action_dim: int) -> np.ndarray:
@@ -130,9 +133,12 @@ def table_tuples(table: pa.Table, frames: PolicyFrames, what: str, vision: Camer
     episodes, frame_index = table["episode_index"].to_numpy(), table["frame_index"].to_numpy()
     rows = frames.row_of(episodes, frame_index, what)
     kind = table["kind"].to_numpy(zero_copy_only=False)
+    # contract 3's valid lengths; a table built before they existed: every step counts as real
+    valid = [torch.from_numpy(table[c].to_numpy().astype(np.int32)) if c in table.column_names else None
+             for c in ("chosen_valid", "rejected_valid")]
     return TupleSet(torch.from_numpy(frames.state[rows]), torch.from_numpy(_chunks(table["chosen"], horizon, A)),
                     torch.from_numpy(_chunks(table["rejected"], horizon, A)),
-                    torch.from_numpy(kind == "identical"), _images(frames, episodes, frame_index, vision))
+                    torch.from_numpy(kind == "identical"), _images(frames, episodes, frame_index, vision), *valid)
 
 
 def _filter(table: pa.Table, column: str, values: tuple[str, ...], keep: bool) -> pa.Table:

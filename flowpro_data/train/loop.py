@@ -79,11 +79,15 @@ class LoopConfig:
     """Fine-tuning lr (cosine-decayed to lr / 4 after warm-up, as the paper's 1e-5 -> 2.5e-6)."""
     warmup_steps: int = 100
     k_draws: int = 4
-    """(t, eps) draws per tuple in the fine-tuning rounds (shared by chosen, rejected, policy, reference)."""
+    """(t, eps) draws per tuple and step in the fine-tuning rounds, drawn anew every step (shared by chosen,
+    rejected, policy, reference)."""
     sft_k_draws: int = 1
-    """Draws per tuple in round 0: plain behaviour cloning needs no shared draws, so more steps for the cost."""
+    """Draws per tuple and step in round 0 (fresh every step too): behaviour cloning shares them with
+    nothing, so one draw buys more steps for the cost."""
     beta: float | None = None
-    """Implicit-reward scale; None: the method's default (``objective.METHOD_TABLE``)."""
+    """Implicit-reward scale; None: the method's default (``objective.METHOD_TABLE``). The flow-matching
+    loss is a mean over the chunk's H x A entries where the paper's norm (arXiv 2606.05468) is a sum, so
+    this beta is the paper's divided by H x A: multiply a published beta by H x A (360 for 30 x 12)."""
     lambda_pro: float = 1.0
     lambda_sft: float = 1.0
     stride: int = 1

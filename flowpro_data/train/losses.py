@@ -1,28 +1,46 @@
-"""Losses as small pure functions over per-sample flow-matching losses (RESEARCH.md, FlowPRO / RPRO).
+"""Losses as small pure functions over per-sample flow-matching losses (FlowPRO / RPRO, Wu et al.,
+arXiv 2606.05468).
 
 Notation: l(s, a) is the per-sample flow-matching loss E_{t,eps} ||v(a_t, t | s) - (a - eps)||^2, used as a
 -log-likelihood proxy; ``l_w``/``l_l`` of the chosen/rejected chunk under the policy, ``ref_w``/``ref_l``
-under the frozen reference, all evaluated on the same (t, eps) draws (Diffusion-DPO, Wallace et al. 2023).
-Every function takes (B,) tensors and returns a scalar mean unless it says otherwise.
+under the frozen reference, all evaluated on the same (t, eps) draws (Diffusion-DPO, Wallace et al. 2023,
+arXiv 2311.12908). Every function takes (B,) tensors and returns a scalar mean unless it says otherwise.
+
+beta's units: our l(s, a) is a *mean* over the chunk's valid H x A entries where the paper's ||.||^2 is a
+*sum* over them, so l_paper = H x A x l_ours and r = (beta / 2)(l_ref - l) makes a beta b here act as the
+paper's b / (H x A): our beta is the paper's divided by H x A (360 for the simulator's 30 x 12 chunks). To
+use a beta from the paper (or from Diffusion-DPO's sum-normalised formula), multiply it by H x A.
 """
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 from torch.nn import functional as F  # noqa: N812 (the usual torch alias)
 
 
-def flow_matching_loss(v_pred: Tensor, a: Tensor, eps: Tensor) -> Tensor:
-    """Per-sample CFM loss ||v - (a - eps)||^2 averaged over the chunk's H x A entries: (...,) from (..., H, A).
+def flow_matching_loss(v_pred: Tensor, a: Tensor, eps: Tensor, valid: Tensor | None = None) -> Tensor:
+    """Per-sample CFM loss ||v - (a - eps)||^2 averaged over the chunk's valid entries: (...,) from (..., H, A).
 
-    RESEARCH.md: l_theta(s, a) = E_{t,eps} ||v_theta(a_t, t | s) - u||^2 with u = a - eps. The mean (not the
-    sum) over action entries keeps beta's scale independent of H and A.
+    l_theta(s, a) = E_{t,eps} ||v_theta(a_t, t | s) - u||^2 with u = a - eps (flow matching, Lipman et al.,
+    arXiv 2210.02747). ``valid`` (..., H) bool marks the real steps: past the end of tau_l, tau_w or an
+    episode a chunk only holds its last command, and those steps carry no loss and exactly zero gradient;
+    the mean runs over the valid steps x A entries. None: every step is real. The mean (not the sum) keeps
+    beta's scale independent of H and A (see the module docstring for beta's units).
     """
-    return (v_pred - (a - eps)).pow(2).mean(dim=(-2, -1))
+    err = (v_pred - (a - eps)).pow(2)
+    if valid is None:
+        return err.mean(dim=(-2, -1))
+    per_step = err.sum(dim=-1)  # (..., H): summed over A first, so the mask works on H entries, not H x A
+    kept = torch.where(valid, per_step, torch.zeros((), dtype=err.dtype, device=err.device)).sum(dim=-1)
+    n_entries = valid.sum(dim=-1).clamp_min(1).to(err.dtype) * err.shape[-1]
+    return kept / n_entries
 
 
 def implicit_reward(l_ref: Tensor, l_theta: Tensor, beta: float) -> Tensor:
-    """r_theta(s, a) = (beta / 2) * (l_ref(s, a) - l_theta(s, a)): zero when the policy equals the reference."""
+    """r_theta(s, a) = (beta / 2) * (l_ref(s, a) - l_theta(s, a)): zero when the policy equals the reference.
+
+    With l a mean over H x A entries, this beta is the paper's divided by H x A (module docstring)."""
     return 0.5 * beta * (l_ref - l_theta)
 
 
@@ -59,5 +77,5 @@ def dpo_sft_loss(r_w: Tensor, r_l: Tensor, l_w: Tensor, lambda_sft: float) -> Te
 
 
 def rpro_loss(r_w: Tensor, r_l: Tensor, l_w: Tensor, lambda_pro: float, lambda_sft: float) -> Tensor:
-    """L_RPRO = lambda_PRO * L_PRO + lambda_SFT * E[l_theta(s, a_w)] (RESEARCH.md)."""
+    """L_RPRO = lambda_PRO * L_PRO + lambda_SFT * E[l_theta(s, a_w)] (Wu et al., arXiv 2606.05468)."""
     return lambda_pro * pro_loss(r_w, r_l) + lambda_sft * sft_loss(l_w)

@@ -160,8 +160,9 @@ def methods_help() -> str:
 
 @dataclass(frozen=True)
 class TupleBatch:
-    """B tuples: raw states (B, S), normalised chunks (B, H, A), identical mask (B,), the stored draws
-    t (B, K) and eps (B, K, H, A), and the reference's losses of chosen/rejected on those draws (B,)."""
+    """B tuples: raw states (B, S), normalised chunks (B, H, A), identical mask (B,), this step's (t, eps)
+    draws t (B, K) and eps (B, K, H, A), shared by chosen, rejected, policy and reference, and the
+    reference's losses of chosen/rejected on those draws (B,)."""
 
     state: Tensor
     chosen: Tensor
@@ -173,6 +174,10 @@ class TupleBatch:
     ref_l: Tensor
     images: Tensor | None = None
     """(B, 3, h, w) uint8 camera frames, for a policy that looks at a camera."""
+    chosen_valid: Tensor | None = None
+    """(B,) int: how many leading steps of each chosen chunk are real (the rest carries no loss); None: H."""
+    rejected_valid: Tensor | None = None
+    """(B,) int, the same for the rejected chunks (unused for identical tuples, which take the chosen's)."""
 
 
 @dataclass(frozen=True)
@@ -183,19 +188,34 @@ class StepOutput:
     r_l: Tensor | None
 
 
+def chunk_pair_losses(model: FlowLossModel, batch: TupleBatch, rejected: bool) -> tuple[Tensor, Tensor]:
+    """l(s, a_w) and l(s, a_l) (B,) on the batch's draws, each averaged over its valid steps: the encoder
+    once, the chosen chunks and the preference tuples' rejected chunks in one chunk pass, and none for the
+    identical tuples' rejected chunks, whose l_l *is* their l_w tensor. ``rejected`` False: l_l is l_w for
+    every tuple (a method that ignores the rejected chunks)."""
+    cond = model.encode(batch.state, batch.images)
+    pref = ~batch.identical
+    if not (rejected and bool(pref.any())):
+        l_w = model.chunk_losses(cond, batch.chosen, batch.t, batch.eps, batch.chosen_valid).mean(1)
+        return l_w, l_w
+    idx = torch.nonzero(pref).squeeze(1)
+    B = len(batch.state)
+    H = batch.chosen.shape[1]
+    valid_w = batch.chosen_valid if batch.chosen_valid is not None else torch.full((B,), H)
+    valid_l = batch.rejected_valid[idx] if batch.rejected_valid is not None else torch.full((len(idx),), H)
+    both = model.chunk_losses(torch.cat([cond, cond[idx]]), torch.cat([batch.chosen, batch.rejected[idx]]),
+                              torch.cat([batch.t, batch.t[idx]]), torch.cat([batch.eps, batch.eps[idx]]),
+                              torch.cat([valid_w, valid_l])).mean(1)
+    l_w = both[:B]
+    return l_w, l_w.index_put((idx,), both[B:])
+
+
 def method_loss(model: FlowLossModel, batch: TupleBatch, method: str, w: LossWeights) -> StepOutput:
     """The training loss of ``method`` on ``batch`` (encoder once, one chunk pass for identical tuples)."""
     spec = method_spec(method)
-    cond = model.encode(batch.state, batch.images)
-    l_w = model.chunk_losses(cond, batch.chosen, batch.t, batch.eps).mean(1)
+    l_w, l_l = chunk_pair_losses(model, batch, spec.uses_rejected)
     if not spec.uses_rejected:
         return StepOutput(spec.loss(LossTerms(l_w), w), l_w, None, None)
-    pref = ~batch.identical
-    l_l = l_w
-    if bool(pref.any()):
-        idx = torch.nonzero(pref).squeeze(1)
-        l_l_pref = model.chunk_losses(cond[idx], batch.rejected[idx], batch.t[idx], batch.eps[idx]).mean(1)
-        l_l = l_w.index_put((idx,), l_l_pref)
     beta = spec.beta(w)
     assert beta is not None  # MethodSpec guarantees it for methods that use the rejected chunks
     r_w = implicit_reward(batch.ref_w, l_w, beta)
@@ -203,18 +223,10 @@ def method_loss(model: FlowLossModel, batch: TupleBatch, method: str, w: LossWei
     return StepOutput(spec.loss(LossTerms(l_w, r_w, r_l), w), l_w, r_w, r_l)
 
 
-@torch.no_grad()
-def reference_losses(ref: FlowLossModel, state: Tensor, chosen: Tensor, rejected: Tensor, identical: Tensor,
-                     t: Tensor, eps: Tensor, batch_size: int = 512, images: Tensor | None = None
-                     ) -> tuple[Tensor, Tensor]:
-    """The frozen reference's l(s, a_w), l(s, a_l) for every tuple on its stored draws, computed once per
-    round. Identical tuples get the same value for both, so their rewards cancel exactly."""
-    ref_w = torch.empty(len(state))
-    ref_l = torch.empty(len(state))
-    for a in range(0, len(state), batch_size):
-        sl = slice(a, a + batch_size)
-        cond = ref.encode(state[sl], None if images is None else images[sl])
-        ref_w[sl] = ref.chunk_losses(cond, chosen[sl], t[sl], eps[sl]).mean(1)
-        ref_l[sl] = ref.chunk_losses(cond, rejected[sl], t[sl], eps[sl]).mean(1)
-    ref_l = torch.where(identical, ref_w, ref_l)
-    return ref_w, ref_l
+def reference_losses(ref: FlowLossModel, batch: TupleBatch, rejected: bool = True) -> tuple[Tensor, Tensor]:
+    """The frozen reference's l(s, a_w), l(s, a_l) on the batch's own draws, computed at every step with
+    no graph (the draws are fresh each step, so nothing can be cached). Identical tuples get the same value
+    for both, so their rewards cancel exactly."""
+    with torch.inference_mode():
+        ref_w, ref_l = chunk_pair_losses(ref, batch, rejected)
+    return ref_w.clone(), ref_l.clone()  # ordinary tensors again, usable next to the policy's graph

@@ -8,15 +8,17 @@ The losses and the trainer only talk to ``FlowLossModel``:
 
 - ``encode(state) -> cond``: the observation encoder, run once per tuple and shared by the chosen and the
   rejected chunk and by all K noise draws;
-- ``chunk_losses(cond, chunk, t, eps) -> (B, K)``: per-sample flow-matching losses of normalised chunks
-  (B, H, A) at times t (B, K) with noise eps (B, K, H, A).
+- ``chunk_losses(cond, chunk, t, eps, valid) -> (B, K)``: per-sample flow-matching losses of normalised
+  chunks (B, H, A) at times t (B, K) with noise eps (B, K, H, A), averaged over each chunk's first
+  ``valid`` (B,) steps (the real ones; None: all H).
 
 lerobot's flow-matching policies can implement it without touching the losses or the trainer: SmolVLA's
 and pi0's ``forward(batch, noise=..., time=...)`` already accept the noise and the time and return the
 per-element MSE against ``noise - actions`` (their sign convention: time 1 is noise). An adapter's
 ``encode`` returns the prepared batch (images, language tokens, state) with the prefix KV cache computed
 once; ``chunk_losses`` repeats it K times, calls the model's action expert with ``time = 1 - t`` and
-``noise = eps`` and means the per-element losses over the chunk, which is exactly l(s, a) here.
+``noise = eps`` and means the per-element losses over the chunk's valid steps (lerobot's
+``action_is_pad`` is the complement of that mask), which is exactly l(s, a) here.
 """
 
 from __future__ import annotations
@@ -37,7 +39,8 @@ class FlowLossModel(Protocol):
 
     def encode(self, state: Tensor, images: Tensor | None = None) -> Tensor: ...
 
-    def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor) -> Tensor: ...
+    def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor,
+                     valid: Tensor | None = None) -> Tensor: ...
 
 
 @dataclass(frozen=True)
@@ -151,13 +154,16 @@ class FlowPolicy(nn.Module):
         x = torch.cat([flat, time_embedding(t, self.cfg.time_features), cond], dim=-1)
         return (self.velocity_net(x) + self.skip(flat)).view_as(a_t)
 
-    def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor) -> Tensor:
-        """Per-sample FM losses (B, K) of normalised chunks (B, H, A) for draws t (B, K), eps (B, K, H, A)."""
+    def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor,
+                     valid: Tensor | None = None) -> Tensor:
+        """Per-sample FM losses (B, K) of normalised chunks (B, H, A) for draws t (B, K), eps (B, K, H, A),
+        averaged over each chunk's first ``valid`` (B,) steps (None: all H)."""
         B, K = t.shape
         a = chunk[:, None].expand(B, K, *chunk.shape[1:])
         a_t = (1 - t)[..., None, None] * eps + t[..., None, None] * a
         v = self.velocity(cond.repeat_interleave(K, dim=0), a_t.reshape(B * K, *chunk.shape[1:]), t.reshape(B * K))
-        return flow_matching_loss(v.view(B, K, *chunk.shape[1:]), a, eps)
+        mask = None if valid is None else (torch.arange(chunk.shape[1], device=chunk.device) < valid[:, None])[:, None]
+        return flow_matching_loss(v.view(B, K, *chunk.shape[1:]), a, eps, mask)
 
     # ---------------------------------------------------------------------------------- sampling
     @torch.no_grad()

@@ -1,13 +1,25 @@
-"""Train one round: batch-mixed tuples, cached reference losses, AdamW with warm-up and cosine decay.
+"""Train one round: batch-mixed tuples, fresh (t, eps) draws, AdamW with warm-up and cosine decay.
 
-One trainer serves every method (``objective.METHOD_TABLE``); they differ only in the loss. Per tuple, K
-(t, eps) draws are made once for the round and stored, the frozen reference's losses on them are cached,
-and the policy is evaluated on the same draws, so an RPRO step costs about one policy pass over the chosen
-and the rejected chunks (one for identical tuples).
+One trainer serves every method (``objective.METHOD_TABLE``); they differ only in the loss. At every step
+each tuple of the batch gets K fresh (t, eps) draws, shared by its chosen and rejected chunks and by the
+policy and the reference, as Diffusion-DPO does (Wallace et al. 2023, arXiv 2311.12908; its code draws
+anew each step). Draws stored once per round let a small policy memorise them (4 demonstrations: loss
+0.135 on the stored draws against 1.13 on fresh ones) and made round-0 SFT ignore half of the cube's y
+offset. The reference's losses are computed on the fly under no_grad, on the same draws (rather than a
+bank of stored draws with cached reference losses): exact, no memory per tuple, and one forward pass of
+the reference, which keeps an RPRO step within 1.3x an SFT step of as many chunks
+(bench/train/bench_step.py, bench/RESULTS.md). The draws of step n come from a generator seeded with
+(seed, n), so a resumed run draws exactly what the uninterrupted one did, and every process of a
+data-parallel run takes its rows of the same global draw.
+
+Chunks carry valid lengths (``TupleSet.chosen_valid``/``rejected_valid``): steps past the end of tau_l,
+tau_w or an episode only hold the last command, and every flow-matching loss averages over the valid
+steps only.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -15,6 +27,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -54,7 +67,8 @@ class TrainConfig:
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
     k_draws: int = 4
-    """(t, eps) draws per tuple, shared by chosen, rejected, policy and reference (not published for RPRO)."""
+    """(t, eps) draws per tuple and step, drawn anew every step and shared by chosen, rejected, policy and
+    reference (not published for RPRO)."""
     weights: LossWeights = field(default_factory=LossWeights)
     seed: int = 0
 
@@ -81,16 +95,45 @@ class TupleSet:
     identical: Tensor
     images: Tensor | None = None
     """(N, 3, h, w) uint8 camera frames at the states, for a policy that looks at a camera."""
+    chosen_valid: Tensor | None = None
+    """(N,) int: how many leading steps of each chosen chunk are real, in 1..H (contract 3's
+    ``chosen_valid``); the rest only holds the last command and carries no loss. None: all H."""
+    rejected_valid: Tensor | None = None
+    """(N,) int, the same for the rejected chunks (contract 3's ``rejected_valid``)."""
+
+    def __post_init__(self) -> None:
+        H = self.chosen.shape[1]
+        for name in ("chosen_valid", "rejected_valid"):
+            v = getattr(self, name)
+            if v is not None and (v.shape != (len(self),) or bool(((v < 1) | (v > H)).any())):
+                raise ValueError(f"TupleSet.{name} must hold {len(self)} lengths in 1..{H}, got shape "
+                                 f"{tuple(v.shape)}, range {int(v.min())}..{int(v.max())}")
 
     def __len__(self) -> int:
         return int(self.state.shape[0])
+
+    def valid_lengths(self) -> tuple[Tensor, Tensor]:
+        """(chosen_valid, rejected_valid) as int64 (N,) tensors, all H where the set has none."""
+        full = torch.full((len(self),), self.chosen.shape[1], dtype=torch.int64)
+        return tuple(full if v is None else v.to(torch.int64)  # type: ignore[return-value]
+                     for v in (self.chosen_valid, self.rejected_valid))
 
 
 def concat_tuples(sets: Sequence[TupleSet]) -> TupleSet:
     """Tuple sets laid end to end (frames kept only when every set has them)."""
     images = [s.images for s in sets]
+    valid = [s.valid_lengths() for s in sets]
     return TupleSet(*(torch.cat([getattr(s, f) for s in sets]) for f in ("state", "chosen", "rejected", "identical")),
-                    images=torch.cat(images) if all(i is not None for i in images) else None)  # type: ignore[arg-type]
+                    images=torch.cat(images) if all(i is not None for i in images) else None,  # type: ignore[arg-type]
+                    chosen_valid=torch.cat([v[0] for v in valid]), rejected_valid=torch.cat([v[1] for v in valid]))
+
+
+def step_draws(seed: int, step: int, batch: int, k: int, horizon: int, action_dim: int) -> tuple[Tensor, Tensor]:
+    """The (t, eps) draws of one step for a global batch: t (B, K) ~ U[0, 1), eps (B, K, H, A) ~ N(0, I),
+    from a generator seeded with (seed, step) alone, so a resumed run draws what an uninterrupted one did."""
+    # torch's CPU generator keeps only 32 bits of a seed: mix (seed, step) into them
+    g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, step]).generate_state(1)[0]))
+    return torch.rand(batch, k, generator=g), torch.randn(batch, k, horizon, action_dim, generator=g)
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -139,17 +182,10 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
     data = concat_tuples([buffers[b] for b in order])
     if policy.cfg.camera and data.images is None:
         raise ValueError(f"the policy looks at camera {policy.cfg.camera!r} but the tuples carry no frames")
-    g = torch.Generator().manual_seed(cfg.seed)
-    N, H, A = data.chosen.shape
-    t = torch.rand(N, cfg.k_draws, generator=g)
-    eps = torch.randn(N, cfg.k_draws, H, A, generator=g)
+    _, H, A = data.chosen.shape
     chosen_n = policy.normalize_actions(data.chosen, data.state)
     rejected_n = policy.normalize_actions(data.rejected, data.state)
-    if reference is not None and spec.needs_reference:
-        ref_w, ref_l = reference_losses(reference, data.state, chosen_n, rejected_n, data.identical, t, eps,
-                                        images=data.images)
-    else:
-        ref_w = ref_l = torch.zeros(N)
+    chosen_valid, rejected_valid = data.valid_lengths()
     sampler = BatchMixSampler({b: len(buffers[b]) for b in order}, cfg.batch_size, max(round_k, 1), cfg.steps,
                               schedule=schedule, seed=cfg.seed)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -179,8 +215,15 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
                          initial=first_step, disable=None if dist.is_main else True)
         for step, idx in enumerate(steps, start=first_step):
             ix = torch.as_tensor(dist.shard(idx))
-            batch = TupleBatch(data.state[ix], chosen_n[ix], rejected_n[ix], data.identical[ix], t[ix], eps[ix],
-                               ref_w[ix], ref_l[ix], None if data.images is None else data.images[ix])
+            t, eps = step_draws(cfg.seed, step, len(idx), cfg.k_draws, H, A)
+            mine = slice(dist.rank * len(ix), (dist.rank + 1) * len(ix))  # this rank's rows of the global draw
+            zero = torch.zeros(len(ix))
+            batch = TupleBatch(data.state[ix], chosen_n[ix], rejected_n[ix], data.identical[ix], t[mine], eps[mine],
+                               zero, zero, None if data.images is None else data.images[ix],
+                               chosen_valid[ix], rejected_valid[ix])
+            if reference is not None and spec.needs_reference:
+                ref_w, ref_l = reference_losses(reference, batch, spec.uses_rejected)
+                batch = dataclasses.replace(batch, ref_w=ref_w, ref_l=ref_l)
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, cfg)
             out = method_loss(policy, batch, cfg.method, cfg.weights)

@@ -81,12 +81,27 @@ def test_method_loss_matches_hand_computed_values_for_rpro_and_the_identical_pat
     assert out.r_w is not None and out.r_l is not None
     assert out.r_w.tolist() == pytest.approx([0.25, -0.25], abs=1e-12)
     assert out.r_l.tolist() == pytest.approx([-0.25, -0.25], abs=1e-12)
-    assert float(out.loss.detach()) == pytest.approx(1.0 * (contrastive + proximal) + 0.5 * sft, rel=1e-12)
+    assert out.loss.item() == pytest.approx(1.0 * (contrastive + proximal) + 0.5 * sft, rel=1e-12)
     # the identical tuple alone: contrastive log 2, both proximal terms at r_w, SFT on its chosen chunk
-    one = TupleBatch(**{f.name: getattr(batch, f.name)[1:] for f in dataclasses.fields(batch) if f.name != "images"})
+    one = TupleBatch(**{f.name: getattr(batch, f.name)[1:] for f in dataclasses.fields(batch)
+                        if getattr(batch, f.name) is not None})
     alone = method_loss(policy, one, "rpro", w)
-    assert float(alone.loss) == pytest.approx(math.log(2) + 2 * prox(-0.25) + 0.5 * 1.25, rel=1e-12)
-    assert float(method_loss(policy, one, "dpo", w).loss) == pytest.approx(math.log(2), rel=1e-12)
+    assert alone.loss.item() == pytest.approx(math.log(2) + 2 * prox(-0.25) + 0.5 * 1.25, rel=1e-12)
+    assert method_loss(policy, one, "dpo", w).loss.item() == pytest.approx(math.log(2), rel=1e-12)
+
+
+def test_padded_steps_carry_no_loss_by_hand() -> None:
+    """v = (0.5, 3.0): with one valid step of two only the first step's error counts, for the policy's
+    chosen and rejected chunks alike."""
+    policy = constant_velocity_policy([0.5, 3.0])
+    batch = dataclasses.replace(hand_batch(), identical=torch.tensor([False, False]),
+                                chosen_valid=torch.tensor([1, 2]), rejected_valid=torch.tensor([1, 1]))
+    out = method_loss(policy, batch, "rpro", LossWeights(beta=2.0))
+    # l_w: tuple 0 (0.5 - 1)^2 = 0.25 (unmasked it would be (0.25 + 4) / 2); tuple 1 ((0.5-2)^2 + 3^2) / 2
+    assert out.l_w.tolist() == pytest.approx([0.25, (2.25 + 9.0) / 2], abs=1e-12)
+    # l_l: tuple 0 (0.5 - 0)^2 = 0.25; tuple 1 (0.5 + 7)^2 = 56.25; r_l = ref_l - l_l (beta 2)
+    assert out.r_l is not None
+    assert out.r_l.tolist() == pytest.approx([1.0 - 0.25, 123.0 - 56.25], abs=1e-12)
 
 
 # ------------------------------------------------------------------------------------------ the table
