@@ -14,7 +14,7 @@ draws), on random tensors of those shapes (the cost does not depend on the value
 
 Steps alternate between the settings (round robin) so machine load drifts hit all of them alike.
 
-    PYTHONPATH=. .venv/bin/python bench/train/bench_step.py [--batch 64] [--steps 200]
+    .venv/bin/python -m bench.train.bench_step [--batch 64] [--steps 200]
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 from flowpro_data.train.trainer import step_draws
 
 ROOT = Path(__file__).resolve().parents[2]
+"""The repository root (where bench/_work/ and the results live)."""
+
 S, H, A, K = 17, 30, 12, 4
 
 

@@ -2,7 +2,7 @@
 
 Only the policy and the ratio differ from FPO: a diagonal Gaussian over the action (normalised to the
 action space's half-range), and r = exp(log pi_new(a | s) - log pi_old(a | s)). The GridWorld reference
-baseline uses a fixed standard deviation (RESEARCH.md); its default here, sqrt(0.5) = 0.707, is the
+baseline uses a fixed standard deviation (FPO's code; docs/method.md); its default here, sqrt(0.5) = 0.707, is the
 covariance 0.5 of the PPO-for-Beginners code the GridWorld reference is built on.
 """
 
@@ -18,6 +18,7 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Normal
 
+from flowpro_data.errors import UsageError
 from flowpro_data.fpo.networks import mlp
 
 
@@ -39,7 +40,7 @@ class PpoArgs:
         if not self.init_std > 0:
             problems.append(f"init_std must be > 0, got {self.init_std}")
         if problems:
-            raise ValueError("PpoArgs: " + "; ".join(problems))
+            raise UsageError("PpoArgs: " + "; ".join(problems))
 
 
 class GaussianActor(nn.Module):

@@ -1,5 +1,4 @@
-"""Losses as small pure functions over per-sample flow-matching losses (FlowPRO / RPRO, Wu et al.,
-arXiv 2606.05468).
+"""Losses as small pure functions over per-sample flow-matching losses (FlowPRO / RPRO, arXiv 2606.05468).
 
 Notation: l(s, a) is the per-sample flow-matching loss E_{t,eps} ||v(a_t, t | s) - (a - eps)||^2, used as a
 -log-likelihood proxy; ``l_w``/``l_l`` of the chosen/rejected chunk under the policy, ``ref_w``/``ref_l``
@@ -22,7 +21,7 @@ from torch.nn import functional as F  # noqa: N812 (the usual torch alias)
 def flow_matching_loss(v_pred: Tensor, a: Tensor, eps: Tensor, valid: Tensor | None = None) -> Tensor:
     """Per-sample CFM loss ||v - (a - eps)||^2 averaged over the chunk's valid entries: (...,) from (..., H, A).
 
-    l_theta(s, a) = E_{t,eps} ||v_theta(a_t, t | s) - u||^2 with u = a - eps (flow matching, Lipman et al.,
+    FlowPRO: l_theta(s, a) = E_{t,eps} ||v_theta(a_t, t | s) - u||^2 with u = a - eps (flow matching, Lipman et al.,
     arXiv 2210.02747). ``valid`` (..., H) bool marks the real steps: past the end of tau_l, tau_w or an
     episode a chunk only holds its last command, and those steps carry no loss and exactly zero gradient;
     the mean runs over the valid steps x A entries. None: every step is real. The mean (not the sum) keeps
@@ -77,5 +76,5 @@ def dpo_sft_loss(r_w: Tensor, r_l: Tensor, l_w: Tensor, lambda_sft: float) -> Te
 
 
 def rpro_loss(r_w: Tensor, r_l: Tensor, l_w: Tensor, lambda_pro: float, lambda_sft: float) -> Tensor:
-    """L_RPRO = lambda_PRO * L_PRO + lambda_SFT * E[l_theta(s, a_w)] (Wu et al., arXiv 2606.05468)."""
+    """L_RPRO = lambda_PRO * L_PRO + lambda_SFT * E[l_theta(s, a_w)] (FlowPRO, arXiv 2606.05468)."""
     return lambda_pro * pro_loss(r_w, r_l) + lambda_sft * sft_loss(l_w)

@@ -13,9 +13,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flowpro_data.pairs.mixing import BatchMixSampler, MixSchedule
 from flowpro_data.train.data import PolicyFrames, demonstration_tuples, table_tuples
 from flowpro_data.train.losses import contrastive_term, flow_matching_loss
+from flowpro_data.train.mixing import BatchMixSampler, MixSchedule
 from flowpro_data.train.objective import LossWeights, TupleBatch, chunk_pair_losses, method_loss, reference_losses
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 from flowpro_data.train.trainer import TrainConfig, TupleSet, concat_tuples, step_draws, train_round
