@@ -210,9 +210,10 @@ def chunk_pair_losses(model: FlowLossModel, batch: TupleBatch, rejected: bool) -
     H = batch.chosen.shape[1]
     valid_w = batch.chosen_valid if batch.chosen_valid is not None else torch.full((B,), H)
     valid_l = batch.rejected_valid[idx] if batch.rejected_valid is not None else torch.full((len(idx),), H)
-    both = model.chunk_losses(torch.cat([cond, cond[idx]]), torch.cat([batch.chosen, batch.rejected[idx]]),
-                              torch.cat([batch.t, batch.t[idx]]), torch.cat([batch.eps, batch.eps[idx]]),
-                              torch.cat([valid_w, valid_l])).mean(1)
+    # one pass over the chosen chunks and the preference tuples' rejected ones, each rejected chunk on its
+    # tuple's row of cond and draws (the model may share work between them: FlowPolicy does)
+    both = model.chunk_losses(cond, torch.cat([batch.chosen, batch.rejected[idx]]), batch.t, batch.eps,
+                              torch.cat([valid_w, valid_l]), rows=torch.cat([torch.arange(B), idx])).mean(1)
     l_w = both[:B]
     return l_w, l_w.index_put((idx,), both[B:])
 

@@ -10,7 +10,9 @@ The losses and the trainer only talk to ``FlowLossModel``:
   rejected chunk and by all K noise draws;
 - ``chunk_losses(cond, chunk, t, eps, valid) -> (B, K)``: per-sample flow-matching losses of normalised
   chunks (B, H, A) at times t (B, K) with noise eps (B, K, H, A), averaged over each chunk's first
-  ``valid`` (B,) steps (the real ones; None: all H).
+  ``valid`` (B,) steps (the real ones; None: all H). ``rows`` (B,), when given, says which row of cond,
+  t and eps each chunk uses: the chosen and the rejected chunk of a tuple share its state and its draws,
+  and a model may exploit that (an adapter can simply index ``cond[rows]``, ``t[rows]``, ``eps[rows]``).
 
 lerobot's flow-matching policies can implement it without touching the losses or the trainer: SmolVLA's
 and pi0's ``forward(batch, noise=..., time=...)`` already accept the noise and the time and return the
@@ -29,6 +31,7 @@ from typing import Protocol
 
 import torch
 from torch import Tensor, nn
+from torch.nn import functional as F  # noqa: N812 (the usual torch alias)
 
 from flowpro_data.train.losses import flow_matching_loss
 from flowpro_data.train.vision import ImageEncoder
@@ -40,7 +43,7 @@ class FlowLossModel(Protocol):
     def encode(self, state: Tensor, images: Tensor | None = None) -> Tensor: ...
 
     def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor,
-                     valid: Tensor | None = None) -> Tensor: ...
+                     valid: Tensor | None = None, rows: Tensor | None = None) -> Tensor: ...
 
 
 @dataclass(frozen=True)
@@ -155,15 +158,49 @@ class FlowPolicy(nn.Module):
         return (self.velocity_net(x) + self.skip(flat)).view_as(a_t)
 
     def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor,
-                     valid: Tensor | None = None) -> Tensor:
-        """Per-sample FM losses (B, K) of normalised chunks (B, H, A) for draws t (B, K), eps (B, K, H, A),
-        averaged over each chunk's first ``valid`` (B,) steps (None: all H)."""
-        B, K = t.shape
-        a = chunk[:, None].expand(B, K, *chunk.shape[1:])
-        a_t = (1 - t)[..., None, None] * eps + t[..., None, None] * a
-        v = self.velocity(cond.repeat_interleave(K, dim=0), a_t.reshape(B * K, *chunk.shape[1:]), t.reshape(B * K))
-        mask = None if valid is None else (torch.arange(chunk.shape[1], device=chunk.device) < valid[:, None])[:, None]
-        return flow_matching_loss(v.view(B, K, *chunk.shape[1:]), a, eps, mask)
+                     valid: Tensor | None = None, rows: Tensor | None = None) -> Tensor:
+        """Per-sample FM losses (N, K) of normalised chunks (N, H, A) for draws t (D, K), eps (D, K, H, A)
+        and features cond (D, hidden), averaged over each chunk's first ``valid`` (N,) steps (None: all H).
+
+        ``rows`` None: chunk n uses row n (D = N). Otherwise chunk n uses row ``rows[n]``, and the linear
+        parts of the network are computed once per row or per chunk instead of once per (chunk, draw):
+        a_t = (1 - t) eps + t a enters the first layer and the skip path linearly, so W a_t = (1 - t) W eps
+        + t W a, where W eps is shared by the chunks of a row (the chosen and rejected chunk of a tuple
+        share its draws) and W a by the K draws of a chunk, and the state's share of the first layer is
+        computed once per row. The same function, about a fifth fewer operations for a preference tuple.
+        """
+        if rows is None:
+            B, K = t.shape
+            a = chunk[:, None].expand(B, K, *chunk.shape[1:])
+            a_t = (1 - t)[..., None, None] * eps + t[..., None, None] * a
+            v = self.velocity(cond.repeat_interleave(K, dim=0), a_t.reshape(B * K, *chunk.shape[1:]),
+                              t.reshape(B * K))
+            mask = None if valid is None else (torch.arange(chunk.shape[1], device=chunk.device)
+                                               < valid[:, None])[:, None]
+            return flow_matching_loss(v.view(B, K, *chunk.shape[1:]), a, eps, mask)
+        return self._shared_row_losses(cond, chunk, t, eps, valid, rows)
+
+    def _shared_row_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor, valid: Tensor | None,
+                           rows: Tensor) -> Tensor:
+        """``chunk_losses`` with ``rows`` (see there): the first layer and the skip path split by linearity."""
+        N, H, A = chunk.shape
+        D, K = t.shape
+        first = self.velocity_net[0]
+        assert isinstance(first, nn.Linear)
+        n_a, n_t = H * A, self.cfg.time_features
+        w_a, w_t, w_c = first.weight[:, :n_a], first.weight[:, n_a:n_a + n_t], first.weight[:, n_a + n_t:]
+        eps_flat = eps.reshape(D, K, n_a)
+        a_flat = chunk.reshape(N, n_a)
+        # per row and draw: the noise and the time (and, once per row, the state); per chunk: the clean actions
+        keep = (1 - t)[..., None]  # (D, K, 1): the noise's share of a_t
+        row_h = torch.addcmul(F.linear(time_embedding(t, n_t), w_t) + F.linear(cond, w_c, first.bias)[:, None],
+                              keep, F.linear(eps_flat, w_a))
+        row_skip = keep * self.skip(eps_flat)
+        t_n = t[rows][..., None]  # (N, K, 1): the actions' share
+        h1 = torch.addcmul(row_h[rows], t_n, F.linear(a_flat, w_a)[:, None])
+        v = torch.addcmul(row_skip[rows], t_n, self.skip(a_flat)[:, None]) + self.velocity_net[1:](h1)
+        mask = None if valid is None else (torch.arange(H, device=chunk.device) < valid[:, None])[:, None]
+        return flow_matching_loss(v.view(N, K, H, A), chunk[:, None].expand(N, K, H, A), eps[rows], mask)
 
     # ---------------------------------------------------------------------------------- sampling
     @torch.no_grad()

@@ -205,3 +205,23 @@ def test_policy_and_reference_share_each_steps_draw() -> None:
     res = train_round(policy, ref, {"current": data}, 1, TrainConfig(method="rpro", steps=1, batch_size=8),
                       schedule=MixSchedule(first_round={"current": 1.0}))
     assert res.r_w == [0.0] and res.r_l == [0.0]
+
+
+# ------------------------------------------------------------------------------------------ shared rows
+def test_shared_rows_compute_the_same_losses_and_gradients_as_one_row_per_chunk() -> None:
+    """FlowPolicy's ``rows`` path (the first layer and the skip path split by linearity, the chosen and
+    rejected chunk of a tuple on one row of draws) is the same function as indexing the rows out."""
+    policy = tiny(7)
+    g = torch.Generator().manual_seed(8)
+    D, K = 5, 3
+    state = torch.randn(D, 3, generator=g)
+    t, eps = torch.rand(D, K, generator=g), torch.randn(D, K, 4, 2, generator=g)
+    rows = torch.tensor([0, 1, 2, 3, 4, 1, 3])
+    chunks = torch.randn(len(rows), 4, 2, generator=g)
+    valid = torch.randint(1, 5, (len(rows),), generator=g)
+    shared = policy.chunk_losses(policy.encode(state), chunks, t, eps, valid, rows=rows)
+    grads_shared = torch.autograd.grad(shared.sum(), list(policy.parameters()))
+    direct = policy.chunk_losses(policy.encode(state)[rows], chunks, t[rows], eps[rows], valid)
+    grads_direct = torch.autograd.grad(direct.sum(), list(policy.parameters()))
+    assert torch.allclose(shared, direct, rtol=1e-12, atol=1e-12)
+    assert all(torch.allclose(a, b, rtol=1e-10, atol=1e-12) for a, b in zip(grads_shared, grads_direct, strict=True))
