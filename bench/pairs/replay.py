@@ -6,8 +6,10 @@ Usage (from the repository root, with the package installed):
 
 For each preference tuple (or a random sample of ``--max-states``), the simulator is reset to its state
 M, the chosen or the rejected chunk plays open-loop for ``--frames`` frames (default the whole chunk; as
-ChunkPolicy plays a chunk, never past its valid length unless ``--ignore-valid``), then the scripted
-expert finishes the task. It prints how often chosen beats, ties (within 0.1 s) or loses to rejected,
+ChunkPolicy plays a chunk; both for as long, never past the shorter valid length unless
+``--ignore-valid``), then the scripted expert finishes the task. The sample is drawn over the dataset's
+frames, so two tables of the same dataset (before and after a change) are replayed on the same states
+wherever both have a tuple. It prints how often chosen beats, ties (within 0.1 s) or loses to rejected,
 and the median completion times, over the genuine states (the task not yet solved or decided at M).
 """
 

@@ -3,7 +3,8 @@
 For a preference tuple at state M of a simulator dataset, the simulator is put back into M (joints, cube
 pose, and which arm holds the cube, inferred from the recorded geometry), a chunk is played open-loop as
 ``train.rollout.ChunkPolicy`` plays one (commands at the control rate, linearly interpolated between the
-chunk's frames) for its first ``n_frames`` real frames, and then the scripted expert (the scripted agent
+chunk's frames) for its first ``n_frames`` frames (both chunks of a tuple for as long, within their valid
+lengths), and then the scripted expert (the scripted agent
 with the true aim, no tremor) takes over; the time from M until the task test first holds is the chunk's
 score. A good label has the chosen chunk finish sooner than the rejected one. The expert alone from M is
 the baseline (and a check that M was reconstructed: from a sound state the expert succeeds).
@@ -108,6 +109,7 @@ class StateReplay:
     intervention_index: int
     held_by: int
     solved_at_m: bool
+    played_frames: int
     expert_s: float | None
     chosen_s: float | None
     rejected_s: float | None
@@ -142,28 +144,37 @@ def replay_pairs(dataset: Path, pairs: Path, *, n_frames: int, max_states: int |
                  time_limit_s: float = 15.0, use_valid: bool = True, sim: BimanualSim | None = None
                  ) -> Iterator[StateReplay]:
     """Replay the preference tuples of a pairs table built from ``dataset`` (at most ``max_states`` of them,
-    drawn with ``seed``). Each chunk plays min(n_frames, its valid length) frames (all ``n_frames`` with
-    ``use_valid=False`` or for a table without valid lengths)."""
+    drawn with ``seed``). Both chunks of a tuple play the same number of frames: ``n_frames``, cut to the
+    shorter of their valid lengths (the padding past it is no label; ``use_valid=False``, or a table without
+    valid lengths, plays ``n_frames`` of each, padding included), so neither is judged over a longer time."""
     sim = sim or BimanualSim()
     fps, index, state, env = _frames(dataset)
     table = pq.read_table(pairs)
     names = table.schema.names
     rows = table.filter(table["kind"].to_numpy(zero_copy_only=False) == "preference")
-    order = np.arange(rows.num_rows)
+    keys = list(zip(rows["episode_index"].to_pylist(), rows["frame_index"].to_pylist(), strict=True))
+    missing = [k for k in keys if k not in index]
+    if missing:
+        raise DatasetError(f"{pairs}: {len(missing)} tuples point at frames {dataset} lacks (the first: episode "
+                           f"{missing[0][0]} frame {missing[0][1]}); was the dataset rebuilt after the pairs?")
+    order = np.arange(len(keys))
     if max_states is not None and max_states < len(order):
-        order = np.sort(np.random.default_rng(seed).choice(len(order), max_states, replace=False))
+        # drawn over the dataset's frames, not the table's rows: tables of one dataset share their sample
+        rank = np.empty(len(index), dtype=np.int64)
+        rank[np.random.default_rng(seed).permutation(len(index))] = np.arange(len(index))
+        order = np.sort(np.argsort(rank[[index[k] for k in keys]], kind="stable")[:max_states])
     for i in order.tolist():
         r = rows.slice(i, 1).to_pylist()[0]
         key = (int(r["episode_index"]), int(r["frame_index"]))
-        if key not in index:
-            raise DatasetError(f"{pairs}: a tuple points at episode {key[0]} frame {key[1]}, which {dataset} lacks")
         s = state_at(sim, state[index[key]], env[index[key]])
         chunks = {w: np.asarray(r[w], dtype=np.float64) for w in ("chosen", "rejected")}
-        plays = {w: min(n_frames, int(r[f"{w}_valid"])) if use_valid and f"{w}_valid" in names else n_frames
-                 for w in chunks}
+        play = n_frames
+        if use_valid and "chosen_valid" in names:
+            play = min(n_frames, int(r["chosen_valid"]), int(r["rejected_valid"]))
         yield StateReplay(
             episode_index=key[0], frame_index=key[1], intervention_index=int(r["intervention_index"]),
             held_by=s.held_by, solved_at_m=solved_or_decided(s),
             expert_s=time_to_success(sim, s, None, 0, fps, time_limit_s),
-            chosen_s=time_to_success(sim, s, chunks["chosen"], plays["chosen"], fps, time_limit_s),
-            rejected_s=time_to_success(sim, s, chunks["rejected"], plays["rejected"], fps, time_limit_s))
+            played_frames=play,
+            chosen_s=time_to_success(sim, s, chunks["chosen"], play, fps, time_limit_s),
+            rejected_s=time_to_success(sim, s, chunks["rejected"], play, fps, time_limit_s))

@@ -54,6 +54,7 @@ def test_replay_times_chunks_and_the_expert_succeeds_from_M(dataset: Path) -> No
         assert r.chosen_s is not None and r.chosen_s > 0  # a chosen chunk never ruins the task
         assert r.rejected_s is None or r.rejected_s > 0
         assert r.verdict() in ("better", "tie", "worse")
-    assert StateReplay(0, 0, 0, -1, False, 3.0, 3.0, None).verdict() == "better"
-    assert StateReplay(0, 0, 0, -1, False, 3.0, 4.0, 3.95).verdict() == "tie"
-    assert StateReplay(0, 0, 0, -1, False, 3.0, None, 5.0).verdict() == "worse"
+        assert 1 <= r.played_frames <= RECIPE.chunk_horizon
+    assert StateReplay(0, 0, 0, -1, False, 30, 3.0, 3.0, None).verdict() == "better"
+    assert StateReplay(0, 0, 0, -1, False, 30, 3.0, 4.0, 3.95).verdict() == "tie"
+    assert StateReplay(0, 0, 0, -1, False, 30, 3.0, None, 5.0).verdict() == "worse"
