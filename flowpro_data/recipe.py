@@ -34,6 +34,9 @@ class VideoSettings:
     preset: int | str | None = 12
     gop: int = 2
     pix_fmt: str = "yuv420p"
+    remux: bool = True
+    """Copy a log's compressed video packets (foxglove CompressedVideo) into the dataset's mp4 when they are
+    already in ``codec`` and fit the frame grid, instead of decoding and re-encoding them."""
 
     def codec_options(self, threads: int | None = None) -> dict[str, str]:
         """Options for PyAV's ``add_stream``, as lerobot passes them for the same codec."""
@@ -274,7 +277,7 @@ def recipe_from_dict(raw: dict[str, Any], source: str = "<dict>") -> Recipe:
     vd = raw.get("video", {})
     video = VideoSettings(codec=vd.get("codec", "libsvtav1"), crf=vd.get("crf", 30),
                           preset=vd.get("preset", 12 if vd.get("codec", "libsvtav1") == "libsvtav1" else None),
-                          gop=vd.get("gop", 2))
+                          gop=vd.get("gop", 2), remux=bool(vd.get("remux", True)))
     return Recipe(
         name=raw["name"], fps=ds.get("fps", DEFAULT_FPS), tolerance_s=ds.get("tolerance_s", DEFAULT_TOLERANCE_S),
         chunk_horizon=ds.get("chunk_horizon", DEFAULT_CHUNK_HORIZON),

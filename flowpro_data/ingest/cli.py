@@ -18,7 +18,8 @@ v3.0 dataset. Every contiguous control segment becomes one episode; frames carry
 meta/interventions.parquet lists every intervention. The rewind and scene reset are not written.
 
 Inputs may be .mcap files, ROS 1 .bag files, ROS 2 bags (a directory with metadata.yaml and .mcap or
-.db3 files, or a lone .db3), or directories of them. Cameras may be JPEG/PNG or raw 8-bit images.
+.db3 files, or a lone .db3), or directories of them. Cameras may be JPEG/PNG, raw 8-bit images, or H.264 /
+H.265 video (foxglove CompressedVideo: copied without re-encoding when --codec matches and it fits the grid).
 Without --recipe, joint names come from the JointState messages on /joint_states and /action,
 cameras from /camera/NAME/compressed, and the frame rate is 30 fps.
 

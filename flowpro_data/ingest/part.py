@@ -37,6 +37,7 @@ from flowpro_data.ingest.segments import (
 from flowpro_data.ingest.source import LogMessages, LogSource, open_log
 from flowpro_data.ingest.streams import IMAGE_SCHEMAS, LogStreams, collect_streams, frame_payload
 from flowpro_data.ingest.video import CameraEncoder, CameraJob
+from flowpro_data.ingest.video_remux import DecodeCamera, RemuxCamera, video_camera
 from flowpro_data.recipe import Recipe, VideoSettings
 
 PART_JSON = "part.json"
@@ -218,12 +219,13 @@ def _encode_videos(reader: LogMessages, streams: LogStreams, pieces: list[_Piece
     for p in pieces:
         bounds.append((start, start + len(p.t_ns)))
         start += len(p.t_ns)
-    encoders: dict[str, CameraEncoder] = {}
+    encoders: dict[str, CameraEncoder | RemuxCamera | DecodeCamera] = {}
     topic_to_cam: dict[str, str] = {}
     for cam in streams.cameras:
         job = CameraJob(cam.name, part_dir / f"{_safe(cam.name)}.mp4", opts.recipe.fps, cam.height, cam.width,
                         opts.video, np.concatenate([p.cam_src[cam.name] for p in pieces]), bounds)
-        encoders[cam.name] = CameraEncoder(job)
+        encoders[cam.name] = (CameraEncoder(job) if cam.video_format is None
+                              else video_camera(job, cam.video_format, cam.keyframes, opts.video))
         topic_to_cam[cam.topic] = cam.name
     for enc in encoders.values():
         enc.start()

@@ -154,9 +154,9 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
         recipe = load_recipe(cfg.recipe) if cfg.recipe else inferred_recipe()
     video = recipe.video
     if cfg.codec == "h264":
-        video = H264_VIDEO
+        video = replace(H264_VIDEO, remux=video.remux)
     elif cfg.codec == "libsvtav1":
-        video = replace(VideoSettings(), crf=video.crf if video.codec == "libsvtav1" else 30)
+        video = replace(VideoSettings(), crf=video.crf if video.codec == "libsvtav1" else 30, remux=video.remux)
     if append:
         info = json.loads((out / "meta" / "info.json").read_text()) if (out / "meta" / "info.json").exists() else {}
         if info and int(info.get("fps", recipe.fps)) != recipe.fps:

@@ -18,6 +18,7 @@ import numpy as np
 
 from flowpro_data import profile
 from flowpro_data.errors import JointNameError, MissingTopicError, SchemaError
+from flowpro_data.ingest.compressed_video import VIDEO_FORMATS, VIDEO_SCHEMAS, PacketDecoder, is_keyframe
 from flowpro_data.ingest.reader import ChannelInfo
 from flowpro_data.ingest.source import LogMessages, MessageDecoders
 from flowpro_data.recipe import Recipe
@@ -26,8 +27,9 @@ JOINT_STATE_SCHEMAS = (profile.SCHEMA_JOINT_STATE,)
 COMPRESSED_IMAGE_SCHEMAS = (profile.SCHEMA_COMPRESSED_IMAGE, profile.SCHEMA_JSON_COMPRESSED_IMAGE,
                             "foxglove_msgs/msg/CompressedImage")
 RAW_IMAGE_SCHEMAS = ("sensor_msgs/msg/Image", "foxglove.RawImage", "foxglove_msgs/msg/RawImage")
-IMAGE_SCHEMAS = (*COMPRESSED_IMAGE_SCHEMAS, *RAW_IMAGE_SCHEMAS)
-"""What a camera topic may carry: compressed frames (JPEG/PNG) or raw pixels, as ROS 2 or foxglove types."""
+IMAGE_SCHEMAS = (*COMPRESSED_IMAGE_SCHEMAS, *RAW_IMAGE_SCHEMAS, *VIDEO_SCHEMAS)
+"""What a camera topic may carry: compressed frames (JPEG/PNG), raw pixels, or video packets (H.264/H.265),
+as ROS 2 or foxglove types."""
 
 RAW_ENCODINGS: dict[str, tuple[int, int | None]] = {
     "rgb8": (3, cv2.COLOR_RGB2BGR), "bgr8": (3, None), "rgba8": (4, cv2.COLOR_RGBA2BGR),
@@ -77,6 +79,10 @@ class CameraIndex:
     ordinal: np.ndarray
     height: int
     width: int
+    video_format: str | None = None
+    """For compressed video (foxglove CompressedVideo): its format, h264 or h265; None for image cameras."""
+    keyframes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    """For compressed video: the ordinals of the messages that hold a keyframe."""
 
 
 @dataclass(frozen=True)
@@ -228,6 +234,9 @@ class _CamAcc:
     n_seen: int = 0
     last_t: int = -1
     shape: tuple[int, int] | None = None
+    video_format: str | None = None
+    keyframes: list[int] = field(default_factory=list)
+    video_decoder: PacketDecoder | None = None
 
 
 def camera_topics(recipe: Recipe, topics: list[str]) -> dict[str, str]:
@@ -242,12 +251,18 @@ def camera_topics(recipe: Recipe, topics: list[str]) -> dict[str, str]:
     return dict(sorted(found.items()))
 
 
+INFERRED_CAMERA_SUFFIXES = ("/image_raw", "/video")
+"""Besides /camera/NAME/compressed, the topics that are cameras when the recipe lists none: raw images and
+compressed video."""
+
+
 def inferred_camera_name(topic: str) -> str | None:
-    """NAME for /camera/NAME/compressed or a raw /camera/NAME/image_raw topic (no recipe cameras), else None."""
+    """NAME for /camera/NAME/compressed, /camera/NAME/image_raw or /camera/NAME/video, else None."""
     name = profile.camera_name_from_topic(topic)
-    if name is None and topic.startswith(profile.CAMERA_TOPIC_PREFIX) and topic.endswith("/image_raw"):
-        name = topic[len(profile.CAMERA_TOPIC_PREFIX):-len("/image_raw")] or None
-        name = name if name and "/" not in name else None
+    for suffix in INFERRED_CAMERA_SUFFIXES:
+        if name is None and topic.startswith(profile.CAMERA_TOPIC_PREFIX) and topic.endswith(suffix):
+            name = topic[len(profile.CAMERA_TOPIC_PREFIX):-len(suffix)] or None
+            name = name if name and "/" not in name else None
     return name
 
 
@@ -317,7 +332,8 @@ def collect_streams(reader: LogMessages, recipe: Recipe) -> LogStreams:
             warnings.append(f"file {path}, topic {topic}: no decodable image; camera {acc.name!r} skipped")
             continue
         cameras.append(CameraIndex(acc.name, topic, np.asarray(acc.t, dtype=np.int64),
-                                   np.asarray(acc.ordinal, dtype=np.int64), acc.shape[0], acc.shape[1]))
+                                   np.asarray(acc.ordinal, dtype=np.int64), acc.shape[0], acc.shape[1],
+                                   acc.video_format, np.asarray(acc.keyframes, dtype=np.int64)))
     cameras.sort(key=lambda c: c.name)
     for topic, c in counts.items():
         bad = c.duplicate_t + c.non_monotonic_t
@@ -383,6 +399,9 @@ def _add_camera_frame(acc: _CamAcc, decoders: MessageDecoders, info: ChannelInfo
     if info.schema_name in RAW_IMAGE_SCHEMAS:
         _add_raw_frame(acc, decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data), ordinal, msg, c, path)
         return
+    if info.schema_name in VIDEO_SCHEMAS:
+        _add_video_frame(acc, decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data), ordinal, msg, c, path)
+        return
     if info.message_encoding == "cdr" and info.schema_name == profile.SCHEMA_COMPRESSED_IMAGE:
         t = cdr_image_stamp_ns(msg.data, msg.log_time)
     if t < 0 or acc.shape is None:
@@ -417,6 +436,40 @@ def _add_raw_frame(acc: _CamAcc, decoded: Any, ordinal: int, msg: Any, c: TopicC
         c.corrupt += 1
         return
     acc.shape = shape
+    t = sensor_time_ns(decoded, msg.log_time)
+    if not _advance(acc.last_t, t, c):
+        return
+    acc.last_t = t
+    acc.t.append(t)
+    acc.ordinal.append(ordinal)
+    c.kept += 1
+
+
+def _add_video_frame(acc: _CamAcc, decoded: Any, ordinal: int, msg: Any, c: TopicCounts, path: str) -> None:
+    """Pass 1 for a video packet: its format and keyframe flag; the size from the first decodable frame.
+    Packets before the first keyframe cannot be decoded and are counted as such."""
+    data, fmt = image_bytes(decoded)
+    fmt = fmt.lower()
+    if fmt not in VIDEO_FORMATS:
+        raise SchemaError(f"compressed video format {fmt!r} is not supported; supported: "
+                          f"{', '.join(VIDEO_FORMATS)}", path=path, topic=acc.topic)
+    if acc.video_format is None:
+        acc.video_format = fmt
+    elif fmt != acc.video_format:
+        raise SchemaError(f"compressed video format changed mid-log from {acc.video_format!r} to {fmt!r}",
+                          path=path, topic=acc.topic)
+    key = is_keyframe(data, fmt)
+    if key:
+        acc.keyframes.append(ordinal)
+    if not acc.keyframes or not data:
+        c.corrupt += 1
+        return
+    if acc.shape is None:
+        acc.video_decoder = acc.video_decoder or PacketDecoder(fmt)
+        frames = acc.video_decoder.decode(ordinal, data)
+        if frames:
+            acc.shape = (int(frames[0][1].shape[0]), int(frames[0][1].shape[1]))
+            acc.video_decoder = None
     t = sensor_time_ns(decoded, msg.log_time)
     if not _advance(acc.last_t, t, c):
         return

@@ -8,10 +8,14 @@ stacks record it. Log times are kept.
 
 from __future__ import annotations
 
+import base64
+import json
 from collections.abc import Callable
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
+import av
 import cv2
 import numpy as np
 from mcap.reader import make_reader
@@ -164,6 +168,87 @@ def copy_mcap_with_raw_images(mcap_path: Path, out: Path, encoding: str, pad: in
                                           "frame_id": msg.header.frame_id},
                                "height": h, "width": w, "encoding": encoding, "is_bigendian": 0,
                                "step": rows.shape[1], "data": rows.tobytes()})
+            writer.add_message(channels[topic], log_time=message.log_time, publish_time=message.publish_time,
+                               data=data, sequence=message.sequence)
+        writer.finish()
+    return out
+
+
+VIDEO_MSGDEF = ("builtin_interfaces/Time timestamp\nstring frame_id\nuint8[] data\nstring format\n" + "=" * 80
+                + "\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n")
+VIDEO_ENCODERS = {"h264": ("libx264", lambda g: {"g": str(g), "bf": "0", "tune": "zerolatency", "preset": "veryfast",
+                                                 "x264-params": f"scenecut=0:keyint={g}:min-keyint={g}"}),
+                  "h265": ("libx265", lambda g: {"preset": "ultrafast", "tune": "zerolatency",
+                                                 "x265-params": f"bframes=0:keyint={g}:min-keyint={g}:scenecut=0:"
+                                                                "log-level=error"})}
+
+
+class AnnexBEncoder:
+    """One camera's frames as an Annex B stream, one packet per frame, keyframes every ``gop`` frames."""
+
+    def __init__(self, fmt: str, gop: int, height: int, width: int) -> None:
+        name, options = VIDEO_ENCODERS[fmt]
+        self.ctx = av.CodecContext.create(name, "w")
+        self.ctx.width, self.ctx.height, self.ctx.pix_fmt = width, height, "yuv420p"
+        self.ctx.time_base = Fraction(1, 30)
+        self.ctx.options = options(gop)
+        self.k = 0
+
+    def encode(self, img_bgr: np.ndarray) -> bytes:
+        frame = av.VideoFrame.from_ndarray(img_bgr, format="bgr24")
+        frame.pts = self.k
+        self.k += 1
+        packets = self.ctx.encode(frame)
+        assert len(packets) == 1, "the encoder must not delay frames (zerolatency, no B-frames)"
+        return bytes(packets[0])
+
+
+def copy_mcap_with_video(mcap_path: Path, out: Path, fmt: str = "h264", gop: int = 45, encoding: str = "cdr"
+                         ) -> Path:
+    """A copy of the MCAP log whose CompressedImage channels become foxglove CompressedVideo channels
+    (/camera/NAME/video; ROS 2 CDR foxglove_msgs/msg/CompressedVideo, or JSON foxglove.CompressedVideo), the
+    JPEG frames encoded as ``fmt`` Annex B packets; everything else is copied as is."""
+    factory = DecoderFactory()
+    encode_cdr = serialize_dynamic("foxglove_msgs/msg/CompressedVideo", VIDEO_MSGDEF)[
+        "foxglove_msgs/msg/CompressedVideo"]
+    with open(mcap_path, "rb") as f, open(out, "wb") as g:
+        reader = make_reader(f)
+        writer = McapWriter(g)
+        writer.start(profile=profile.PROFILE)
+        schemas: dict[str, int] = {}
+        channels: dict[str, int] = {}
+        decoders: dict[int, Any] = {}
+        encoders: dict[str, AnnexBEncoder] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            video = schema is not None and schema.name == profile.SCHEMA_COMPRESSED_IMAGE
+            if video and encoding == "json":
+                name, sfmt, text = "foxglove.CompressedVideo", "jsonschema", b"{}"
+            elif video:
+                name, sfmt, text = "foxglove_msgs/msg/CompressedVideo", "ros2msg", VIDEO_MSGDEF.encode()
+            else:
+                name, sfmt, text = schema.name, schema.encoding, schema.data
+            if name not in schemas:
+                schemas[name] = writer.register_schema(name, sfmt, text)
+            topic = channel.topic.replace("/compressed", "/video") if video else channel.topic
+            if topic not in channels:
+                channels[topic] = writer.register_channel(topic, "json" if video and encoding == "json"
+                                                          else channel.message_encoding, schemas[name])
+            data = message.data
+            if video:
+                if channel.id not in decoders:
+                    decoders[channel.id] = factory.decoder_for("cdr", schema)
+                msg = decoders[channel.id](message.data)
+                img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+                if topic not in encoders:
+                    encoders[topic] = AnnexBEncoder(fmt, gop, *img.shape[:2])
+                packet = encoders[topic].encode(img)
+                sec, nsec = msg.header.stamp.sec, msg.header.stamp.nanosec
+                if encoding == "json":
+                    data = json.dumps({"timestamp": {"sec": sec, "nsec": nsec}, "frame_id": msg.header.frame_id,
+                                       "data": base64.b64encode(packet).decode(), "format": fmt}).encode()
+                else:
+                    data = encode_cdr({"timestamp": {"sec": sec, "nanosec": nsec}, "frame_id": msg.header.frame_id,
+                                       "data": packet, "format": fmt})
             writer.add_message(channels[topic], log_time=message.log_time, publish_time=message.publish_time,
                                data=data, sequence=message.sequence)
         writer.finish()
