@@ -16,13 +16,13 @@ from flowpro_data.train.data import CameraInput, demonstration_tuples, read_poli
 from flowpro_data.train.loop import LoopConfig, SimLoop, new_policy
 from flowpro_data.train.objective import LossWeights, TupleBatch, method_loss
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
-from flowpro_data.train.trainer import TupleSet
+from flowpro_data.train.trainer import TrainConfig, TupleSet
 from flowpro_data.train.vision import resize_rgb
 
 
 def _camera_config(out: Path) -> LoopConfig:
-    return LoopConfig(out=out, method="rpro", rounds=1, expert_episodes=2, rollout_episodes=1, eval_episodes=1,
-                      sft_steps=8, round_steps=3, batch_size=8, time_limit_s=5.0, camera="top",
+    return LoopConfig(out=out, rounds=1, expert_episodes=2, rollout_episodes=1, eval_episodes=1, sft_steps=8,
+                      train=TrainConfig(method="rpro", steps=3, batch_size=8), time_limit_s=5.0, camera="top",
                       camera_resolution=(48, 64), image_size=(24, 32), workers=1)
 
 
