@@ -20,7 +20,14 @@ import av
 import numpy as np
 
 from flowpro_data.ingest.compressed_video import VIDEO_FORMATS, PacketDecoder
-from flowpro_data.ingest.video import CameraEncoder, CameraJob, downsample_for_stats, stats_sample_indices
+from flowpro_data.ingest.video import (
+    CameraEncoder,
+    CameraJob,
+    downsample_for_stats,
+    save_npy,
+    stats_sample_indices,
+    writing,
+)
 from flowpro_data.recipe import VideoSettings
 
 
@@ -54,7 +61,8 @@ class RemuxCamera:
         self.fmt = fmt
         self._spool = job.path.with_suffix(f".{fmt}")
         self._needed = set(int(o) for o in job.frame_src)
-        self._file = open(self._spool, "wb")  # noqa: SIM115 (closed in finish())
+        with writing(self._spool):
+            self._file = open(self._spool, "wb")  # noqa: SIM115 (closed in finish())
 
     def start(self) -> None:
         """Nothing runs in the background: copying packets costs next to nothing."""
@@ -63,13 +71,15 @@ class RemuxCamera:
         return ordinal in self._needed
 
     def put(self, ordinal: int, data: bytes | np.ndarray) -> None:
-        self._file.write(bytes(data))
+        with writing(self._spool):
+            self._file.write(bytes(data))
 
     def finish(self) -> None:
-        self._file.close()
+        with writing(self._spool):
+            self._file.close()
         job = self.job
         rate = Fraction(job.fps)
-        with av.open(str(self._spool), format=VIDEO_FORMATS[self.fmt][0]) as src, \
+        with writing(job.path), av.open(str(self._spool), format=VIDEO_FORMATS[self.fmt][0]) as src, \
                 av.open(str(job.path), "w") as dst:
             in_stream = src.streams.video[0]
             out_stream = dst.add_stream_from_template(in_stream)
@@ -100,7 +110,7 @@ class RemuxCamera:
                     samples.append(downsample_for_stats(frame.to_ndarray(format="rgb24").transpose(2, 0, 1)))
                 if k + 1 in piece_end:
                     name = f"{job.path.stem}.stats-{piece_end[k + 1]:05d}.npy"
-                    np.save(job.path.parent / name, np.stack(samples))
+                    save_npy(job.path.parent / name, np.stack(samples))
                     job.stats_files.append(name)
                     samples = []
 
