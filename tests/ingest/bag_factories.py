@@ -23,7 +23,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.rosbag1 import Writer as Writer1
-from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
@@ -58,13 +58,17 @@ or None to copy the message as it is."""
 
 
 def copy_mcap_to_bag(mcap_path: Path, out: Path, kind: str, *, custom_data: dict[str, str] | None = None,
-                     transform: Transform | None = None) -> Path:
-    """Write ``out`` (a .bag file for kind "ros1", a bag directory for "ros2-sqlite3") with the log's messages."""
+                     transform: Transform | None = None, compressed: bool = False) -> Path:
+    """Write ``out`` (a .bag file for kind "ros1", a bag directory for "ros2-sqlite3" or "ros2-mcap") with the
+    log's messages; ``compressed``: rosbag2's file compression (zstd)."""
     ros1 = kind == "ros1"
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     factory = DecoderFactory()
     decoders: dict[int, Any] = {}
-    writer: Any = Writer1(out) if ros1 else Writer2(out, version=9, storage_plugin=StoragePlugin.SQLITE3)
+    storage = StoragePlugin.MCAP if kind == "ros2-mcap" else StoragePlugin.SQLITE3
+    writer: Any = Writer1(out) if ros1 else Writer2(out, version=9, storage_plugin=storage)
+    if compressed:
+        writer.set_compression(CompressionMode.FILE, CompressionFormat.ZSTD)
     connections: dict[tuple[str, str], Any] = {}
     with open(mcap_path, "rb") as f:
         reader = make_reader(f)

@@ -17,7 +17,13 @@ from factories import LogSpec, write_log
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from flowpro_data.ingest.cli import main as ingest_main
-from flowpro_data.ingest.source import FORMAT_ROS1, FORMAT_ROS2_SQLITE3, discover_logs
+from flowpro_data.ingest.source import (
+    FORMAT_MCAP,
+    FORMAT_ROS1,
+    FORMAT_ROS2_ROSBAGS,
+    FORMAT_ROS2_SQLITE3,
+    discover_logs,
+)
 
 BAG_KINDS = ("ros1", "ros2-sqlite3")
 
@@ -101,6 +107,24 @@ def test_bag_ingest_equals_the_mcap_ingest(bag: Path, mcap_dataset: Path, tmp_pa
         assert item_b["task"] == item_a["task"]
         for key in ("observation.state", "action", "observation.images.top", "observation.images.wrist"):
             np.testing.assert_array_equal(item_a[key].numpy(), item_b[key].numpy(), err_msg=key)
+
+
+@pytest.mark.parametrize(("kind", "compressed", "fmt"), [
+    ("ros2-sqlite3", True, FORMAT_ROS2_SQLITE3),   # rosbags decompresses the .db3.zstd file
+    ("ros2-mcap", True, FORMAT_ROS2_ROSBAGS),      # a .mcap.zstd file: read through rosbags too
+    ("ros2-mcap", False, FORMAT_MCAP),             # plain MCAP storage: the mcap reader, std_msgs/String events
+])
+def test_other_ros2_storages_ingest_alike(kind: str, compressed: bool, fmt: str, mcap_log: Path,
+                                          mcap_dataset: Path, tmp_path: Path) -> None:
+    bag = copy_mcap_to_bag(mcap_log, tmp_path / "bag", kind, compressed=compressed)
+    (source,) = discover_logs([bag])
+    assert source.format == fmt
+    code, rep = ingest([bag], tmp_path / "ds")
+    assert code == 0, rep
+    a, b = frames(mcap_dataset), frames(tmp_path / "ds")
+    assert len(a) == len(b)
+    for col in ("observation.state", "action", "intervention.phase", "intervention.index", "episode_index"):
+        np.testing.assert_array_equal(np.stack(a[col].to_numpy()), np.stack(b[col].to_numpy()), err_msg=col)
 
 
 def test_ros2_bag_task_from_custom_data(mcap_log: Path, tmp_path: Path) -> None:
