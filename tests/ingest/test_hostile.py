@@ -149,13 +149,12 @@ def test_a_failing_write_stops_the_ingest_with_the_path_and_the_cause(tmp_path: 
 def test_a_video_that_fails_to_close_raises_instead_of_hanging(tmp_path: Path) -> None:
     """The original hang: the encoder consumed its stop marker, failed in close() and waited for another."""
     target = tmp_path / "top.mp4"
-    target.symlink_to("/dev/full")  # every write fails with ENOSPC; a few small frames stay buffered until close
-    job = CameraJob("top", target, 30, 32, 32, H264_VIDEO, np.arange(5), piece_bounds=[])
+    target.symlink_to("/dev/full")  # every write fails with ENOSPC
+    # one frame: the H.264 encoder holds it back, so the first write (the mp4 header) happens in close()
+    job = CameraJob("top", target, 30, 32, 32, H264_VIDEO, np.arange(1), piece_bounds=[])
     encoder = CameraEncoder(job)
     encoder.start()
-    jpeg = cv2.imencode(".jpg", textured_frame(32, 32, 0))[1].tobytes()
-    for k in range(5):
-        encoder.put(k, jpeg)
+    encoder.put(0, cv2.imencode(".jpg", textured_frame(32, 32, 0))[1].tobytes())
     raised: list[BaseException] = []
 
     def finish() -> None:
