@@ -274,9 +274,9 @@ def _run_locked(cfg: IngestConfig, out: Path, stage: Path) -> IngestReport:
         recipe = load_recipe(cfg.recipe) if cfg.recipe else inferred_recipe()
     video = recipe.video
     if cfg.codec == "h264":
-        video = H264_VIDEO
+        video = replace(H264_VIDEO, remux=video.remux)
     elif cfg.codec == "libsvtav1":
-        video = replace(VideoSettings(), crf=video.crf if video.codec == "libsvtav1" else 30)
+        video = replace(VideoSettings(), crf=video.crf if video.codec == "libsvtav1" else 30, remux=video.remux)
     if append:
         info = json.loads((out / INFO_PATH).read_text()) if (out / INFO_PATH).exists() else {}
         if info and int(info.get("fps", recipe.fps)) != recipe.fps:
