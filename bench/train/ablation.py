@@ -20,23 +20,28 @@ interrupted ablation continues where it stopped. Results: <out>/results.json, re
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from flowpro_data.cli_config import ConfigParser, comma_separated, option
 from flowpro_data.train.loop import LoopConfig, round_dir
-from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS
+from flowpro_data.train.objective import METHODS, PREFERENCE_METHODS, LossWeights
 from flowpro_data.train.stats import cmh_one_sided
+from flowpro_data.train.trainer import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 """The repository root (where bench/_work/ and the results live)."""
+
+
+def _ints(default: tuple[int, ...]) -> Any:
+    return option(default, parse=comma_separated(int), metavar="N,N,...")
 
 
 @dataclass(frozen=True)
@@ -44,35 +49,42 @@ class AblationArgs:
     """Scale of the ablation (defaults sized for 2 CPU cores; the paper's is far larger)."""
 
     out: Path = ROOT / "bench" / "_work" / "ablation"
-    seeds: tuple[int, ...] = (0, 1, 2)
+    """Where the runs, results.json and the tables go."""
+    seeds: tuple[int, ...] = _ints((0, 1, 2))
+    """Reported seeds (default 0,1,2)."""
     validation_seed: int = 100
-    methods: tuple[str, ...] = METHODS
-    betas: tuple[float, ...] = (1.0, 10.0, 100.0)
+    """The seed of the beta sweep (not a reported seed)."""
+    methods: tuple[str, ...] = option(METHODS, parse=comma_separated(str), metavar="M,M,...")
+    """Methods to compare (default: every method of objective.METHOD_TABLE)."""
+    betas: tuple[float, ...] = option((1.0, 10.0, 100.0, 360.0, 3600.0, 36000.0), parse=comma_separated(float),
+                                      metavar="B,B,...")
+    """betas of the sweep. Our beta is the paper's divided by H x A = 360 (a mean over the chunk's entries
+    against its sum): the default grid is the old 1, 10, 100 and the same values in the paper's units
+    (x 360)."""
     sweep_rounds: int = 1
+    """Rounds of each sweep run."""
     rounds: int = 3
+    """Rounds of each reported run."""
     expert_episodes: int = 40
+    """Demonstrations for round 0."""
     rollout_episodes: int = 10
+    """Policy rollouts per round."""
     eval_episodes: int = 20
+    """Evaluation episodes per split after every round."""
     sft_steps: int = 4000
+    """Steps of round 0 (SFT)."""
     round_steps: int = 600
+    """Steps of every later round."""
     batch_size: int = 64
+    """Global batch."""
     stride: int = 2
+    """Pair every stride-th state."""
     jobs: int = 2
+    """Runs at a time (one process and one torch thread each)."""
 
 
 def parse_args(argv: list[str] | None = None) -> AblationArgs:
-    d = AblationArgs()
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in fields(AblationArgs):
-        default = getattr(d, f.name)
-        if isinstance(default, tuple):
-            kind = type(default[0])
-            p.add_argument(f"--{f.name.replace('_', '-')}", type=lambda s, k=kind: tuple(k(x) for x in s.split(",")),
-                           default=default, help=f"comma-separated (default {','.join(map(str, default))})")
-        else:
-            p.add_argument(f"--{f.name.replace('_', '-')}", type=type(default), default=default,
-                           help=f"(default {default})")
-    return AblationArgs(**vars(p.parse_args(argv)))
+    return ConfigParser(AblationArgs, prog="python -m bench.train.ablation", description=__doc__).parse(argv)[0]
 
 
 def _run(cfg: LoopConfig) -> dict[str, Any]:
@@ -103,11 +115,15 @@ def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     t0 = time.perf_counter()
     common = {"expert_episodes": a.expert_episodes, "rollout_episodes": a.rollout_episodes,
-              "eval_episodes": a.eval_episodes, "sft_steps": a.sft_steps, "round_steps": a.round_steps,
-              "batch_size": a.batch_size, "stride": a.stride, "workers": 1}
+              "eval_episodes": a.eval_episodes, "sft_steps": a.sft_steps, "stride": a.stride, "workers": 1}
+
+    def training(method: str, beta: float | None = None) -> TrainConfig:
+        weights = LossWeights() if beta is None else LossWeights(beta=beta)
+        return TrainConfig(method=method, steps=a.round_steps, batch_size=a.batch_size, weights=weights)
+
     seeds = (a.validation_seed, *a.seeds)
     print(f"[1/3] round 0 (SFT) for seeds {', '.join(map(str, seeds))}")
-    bases = _parallel([LoopConfig(out=a.out / f"seed-{s}" / "base", method="sft", rounds=0, seed=s, **common)
+    bases = _parallel([LoopConfig(out=a.out / f"seed-{s}" / "base", train=training("sft"), rounds=0, seed=s, **common)
                        for s in seeds], a.jobs)
     base_of = {s: a.out / f"seed-{s}" / "base" for s in seeds}
 
@@ -118,22 +134,22 @@ def main(argv: list[str] | None = None) -> int:
     sweep_methods = [m for m in a.methods if m in PREFERENCE_METHODS]
     print(f"[2/3] beta sweep on validation seed {a.validation_seed}: {', '.join(sweep_methods)} x "
           f"beta {', '.join(map(str, a.betas))}")
-    sweep_cfgs = [from_base(a.validation_seed, out=a.out / "sweep" / f"{m}-beta{b:g}", method=m, beta=b,
+    sweep_cfgs = [from_base(a.validation_seed, out=a.out / "sweep" / f"{m}-beta{b:g}", train=training(m, b),
                             rounds=a.sweep_rounds) for m in sweep_methods for b in a.betas]
     sweep = _parallel(sweep_cfgs, a.jobs)
     sweep_table: dict[str, dict[str, tuple[int, int]]] = {}
     for cfg, res in zip(sweep_cfgs, sweep, strict=True):
-        sweep_table.setdefault(cfg.method, {})[f"{cfg.beta:g}"] = _score(res["records"][-1])
+        sweep_table.setdefault(cfg.method, {})[f"{cfg.train.weights.beta:g}"] = _score(res["records"][-1])
     chosen = {m: float(max(sorted(t, key=float), key=lambda b, t=t: sum(t[b]))) for m, t in sweep_table.items()}
     print("      chosen beta: " + ", ".join(f"{m} {b:g}" for m, b in chosen.items()))
     print(f"[3/3] {len(a.methods)} methods x seeds {', '.join(map(str, a.seeds))} x {a.rounds} rounds")
-    main_cfgs = [from_base(s, out=a.out / f"seed-{s}" / m, method=m, rounds=a.rounds,
-                           **({"beta": chosen[m]} if m in chosen else {})) for s in a.seeds for m in a.methods]
+    main_cfgs = [from_base(s, out=a.out / f"seed-{s}" / m, train=training(m, chosen.get(m)), rounds=a.rounds)
+                 for s in a.seeds for m in a.methods]
     runs = _parallel(main_cfgs, a.jobs)
     results = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(a).items()},
                "sweep": sweep_table, "chosen_beta": chosen,
                "base": {str(s): r["records"][0]["evals"] for s, r in zip(seeds, bases, strict=True)},
-               "runs": [{"seed": c.seed, "method": c.method, "beta": c.beta, **r}
+               "runs": [{"seed": c.seed, "method": c.method, "beta": c.train.weights.beta, **r}
                         for c, r in zip(main_cfgs, runs, strict=True)],
                "seconds": time.perf_counter() - t0}
     a.out.mkdir(parents=True, exist_ok=True)

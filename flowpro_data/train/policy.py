@@ -8,15 +8,17 @@ The losses and the trainer only talk to ``FlowLossModel``:
 
 - ``encode(state) -> cond``: the observation encoder, run once per tuple and shared by the chosen and the
   rejected chunk and by all K noise draws;
-- ``chunk_losses(cond, chunk, t, eps) -> (B, K)``: per-sample flow-matching losses of normalised chunks
-  (B, H, A) at times t (B, K) with noise eps (B, K, H, A).
+- ``chunk_losses(cond, chunk, t, eps, valid) -> (B, K)``: per-sample flow-matching losses of normalised
+  chunks (B, H, A) at times t (B, K) with noise eps (B, K, H, A), averaged over each chunk's first
+  ``valid`` (B,) steps (the real ones; None: all H).
 
 lerobot's flow-matching policies can implement it without touching the losses or the trainer: SmolVLA's
 and pi0's ``forward(batch, noise=..., time=...)`` already accept the noise and the time and return the
 per-element MSE against ``noise - actions`` (their sign convention: time 1 is noise). An adapter's
 ``encode`` returns the prepared batch (images, language tokens, state) with the prefix KV cache computed
 once; ``chunk_losses`` repeats it K times, calls the model's action expert with ``time = 1 - t`` and
-``noise = eps`` and means the per-element losses over the chunk, which is exactly l(s, a) here.
+``noise = eps`` and means the per-element losses over the chunk's valid steps (lerobot's
+``action_is_pad`` is the complement of that mask), which is exactly l(s, a) here.
 """
 
 from __future__ import annotations
@@ -37,7 +39,8 @@ class FlowLossModel(Protocol):
 
     def encode(self, state: Tensor, images: Tensor | None = None) -> Tensor: ...
 
-    def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor) -> Tensor: ...
+    def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor,
+                     valid: Tensor | None = None) -> Tensor: ...
 
 
 @dataclass(frozen=True)
@@ -151,23 +154,36 @@ class FlowPolicy(nn.Module):
         x = torch.cat([flat, time_embedding(t, self.cfg.time_features), cond], dim=-1)
         return (self.velocity_net(x) + self.skip(flat)).view_as(a_t)
 
-    def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor) -> Tensor:
-        """Per-sample FM losses (B, K) of normalised chunks (B, H, A) for draws t (B, K), eps (B, K, H, A)."""
+    def chunk_losses(self, cond: Tensor, chunk: Tensor, t: Tensor, eps: Tensor,
+                     valid: Tensor | None = None) -> Tensor:
+        """Per-sample FM losses (B, K) of normalised chunks (B, H, A) for draws t (B, K), eps (B, K, H, A),
+        averaged over each chunk's first ``valid`` (B,) steps (None: all H)."""
         B, K = t.shape
         a = chunk[:, None].expand(B, K, *chunk.shape[1:])
         a_t = (1 - t)[..., None, None] * eps + t[..., None, None] * a
         v = self.velocity(cond.repeat_interleave(K, dim=0), a_t.reshape(B * K, *chunk.shape[1:]), t.reshape(B * K))
-        return flow_matching_loss(v.view(B, K, *chunk.shape[1:]), a, eps)
+        mask = None if valid is None else (torch.arange(chunk.shape[1], device=chunk.device) < valid[:, None])[:, None]
+        return flow_matching_loss(v.view(B, K, *chunk.shape[1:]), a, eps, mask)
 
     # ---------------------------------------------------------------------------------- sampling
     @torch.no_grad()
     def sample(self, state: Tensor, noise: Tensor | None = None, steps: int | None = None,
-               images: Tensor | None = None) -> Tensor:
-        """Action chunks (B, H, A) in dataset units by forward Euler from t = 0 (noise) to t = 1."""
+               images: Tensor | None = None, noise_scale: float = 1.0) -> Tensor:
+        """Action chunks (B, H, A) in dataset units by forward Euler from t = 0 (noise) to t = 1.
+
+        The integration starts at a_0 = noise_scale * eps, eps the given ``noise`` (B, H, A) or a fresh
+        N(0, I) draw. ``noise_scale`` 1 samples the learned chunk distribution (standard sampling, as the
+        paper's robots act, arXiv 2606.05468); 0 integrates from a_0 = 0, the flow's deterministic mode
+        (as FPO++ evaluates, arXiv 2602.02481); values in between narrow the spread.
+        """
         steps = steps or self.cfg.euler_steps
         cond = self.encode(state, images)
         B = state.shape[0]
-        a = noise if noise is not None else torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=state.device)
+        if noise is None:
+            shape = (B, self.cfg.horizon, self.cfg.action_dim)
+            noise = torch.zeros(shape, device=state.device) if noise_scale == 0 else torch.randn(shape,
+                                                                                                device=state.device)
+        a = noise if noise_scale == 1 else noise_scale * noise
         dt = 1.0 / steps
         for k in range(steps):
             t = torch.full((B,), k * dt, device=state.device)
