@@ -1,7 +1,7 @@
-"""Simulator datasets for the replay audit (bench/pairs/replay.py): rollouts with operator interventions.
+"""Simulator datasets for the replay audit (bench.pairs.replay): rollouts with operator interventions.
 
 Usage (from the repository root, with the package installed):
-    .venv/bin/python bench/pairs/replay_data.py OUT [--episodes 30] [--sft-steps 4000]
+    .venv/bin/python -m bench.pairs.replay_data OUT [--episodes 30] [--sft-steps 4000]
 
 Writes OUT/scripted/dataset (the scripted base policy rolled out, seed 7) and OUT/learned/round-001/dataset
 (an SFT policy trained on 40 demonstrations with the training loop's defaults, rolled out with seed 12), both
@@ -17,8 +17,9 @@ import sys
 import time
 from pathlib import Path
 
+from flowpro_data.dataset import pairs_path
 from flowpro_data.errors import DatasetError
-from flowpro_data.pairs.build import BuildConfig, build_pairs, pairs_path
+from flowpro_data.pairs.build import BuildConfig, build_pairs
 from flowpro_data.recipe import load_recipe
 from flowpro_data.train.checkpoint import load_checkpoint
 from flowpro_data.train.loop import LoopConfig, SimLoop, ingest, record, round_dir
