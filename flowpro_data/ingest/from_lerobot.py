@@ -24,7 +24,7 @@ from pathlib import Path
 from flowpro_data import __version__
 from flowpro_data.console import get_logger
 from flowpro_data.errors import DatasetError, UsageError
-from flowpro_data.ingest.run import recover_swap, staging_dir
+from flowpro_data.ingest.run import check_output, recover_swap, staging_dir
 
 log = get_logger("ingest.from_lerobot")
 
@@ -116,6 +116,7 @@ def run_from_lerobot(cfg: FromLerobotConfig) -> ImportReport:
     recover_swap(out, stage)
     if out.exists() and not cfg.overwrite:
         raise DatasetError(f"output {out} exists; pass --overwrite to replace it")
+    check_output(out, [source_root], append=False, overwrite=cfg.overwrite)  # only a flowpro dataset is replaced
     source = open_source(source_root)
     negative_frames = max(1, round(cfg.negative_seconds * source.fps))
     shutil.rmtree(stage, ignore_errors=True)

@@ -418,6 +418,16 @@ def test_existing_output_overlap_and_usage(dagger: tuple[Path, Path, Any, Any], 
     assert not (tmp_path / "x").exists()
 
 
+def test_overwrite_replaces_only_a_flowpro_dataset(dagger: tuple[Path, Path, Any, Any], tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "keep.txt").write_text("mine")
+    assert ingest_main(["--from-lerobot", str(dagger[0]), "--out", str(notes), "--overwrite", "-q"]) == 2
+    assert f"refusing to overwrite {notes}: it is a directory, not a flowpro dataset" in error_of(capsys)
+    assert sorted(p.name for p in notes.iterdir()) == ["keep.txt"]
+
+
 def test_overwrite_replaces_the_import_whole(dagger: tuple[Path, Path, Any, Any], tmp_path: Path) -> None:
     src = dagger[0]
     code, _, out = run_cli(tmp_path, src)
