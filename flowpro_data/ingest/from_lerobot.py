@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,7 +23,7 @@ from pathlib import Path
 from flowpro_data import __version__
 from flowpro_data.console import get_logger
 from flowpro_data.errors import DatasetError, UsageError
-from flowpro_data.ingest.run import check_output, recover_swap, staging_dir
+from flowpro_data.ingest.run import check_output, clear_staging, recover_swap, staging_dir, staging_lock
 
 log = get_logger("ingest.from_lerobot")
 
@@ -113,28 +112,28 @@ def run_from_lerobot(cfg: FromLerobotConfig) -> ImportReport:
     source_root, out = cfg.source, cfg.out
     _check_paths(source_root, out)
     stage = staging_dir(out)
-    recover_swap(out, stage)
-    if out.exists() and not cfg.overwrite:
-        raise DatasetError(f"output {out} exists; pass --overwrite to replace it")
-    check_output(out, [source_root], append=False, overwrite=cfg.overwrite)  # only a flowpro dataset is replaced
-    source = open_source(source_root)
-    negative_frames = max(1, round(cfg.negative_seconds * source.fps))
-    shutil.rmtree(stage, ignore_errors=True)
-    stage.mkdir(parents=True)
-    build = stage / "dataset"
-    try:
-        result = write_import(source, build, repo_id=cfg.repo_id or f"flowpro/{out.name}",
-                              negative_frames=negative_frames, negative_seconds=cfg.negative_seconds)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
-    written = result.episodes > 0
-    if written:
-        (stage / "READY").write_text("ok")
-        if out.exists():
-            os.replace(out, stage / "old")
-        os.replace(build, out)
-    shutil.rmtree(stage, ignore_errors=True)
+    with staging_lock(out, stage):  # one writer per dataset, log ingest included
+        recover_swap(out, stage)
+        if out.exists() and not cfg.overwrite:
+            raise DatasetError(f"output {out} exists; pass --overwrite to replace it")
+        check_output(out, [source_root], append=False, overwrite=cfg.overwrite)  # only a flowpro dataset is replaced
+        source = open_source(source_root)
+        negative_frames = max(1, round(cfg.negative_seconds * source.fps))
+        clear_staging(stage)
+        build = stage / "dataset"
+        try:
+            result = write_import(source, build, repo_id=cfg.repo_id or f"flowpro/{out.name}",
+                                  negative_frames=negative_frames, negative_seconds=cfg.negative_seconds)
+        except BaseException:
+            clear_staging(stage)
+            raise
+        written = result.episodes > 0
+        if written:
+            (stage / "READY").write_text("ok")
+            if out.exists():
+                os.replace(out, stage / "old")
+            os.replace(build, out)
+        clear_staging(stage)
     report = ImportReport(
         source=str(source_root), dataset=str(out), dataset_written=written, kind=source.kind,
         intervention_column=source.column, negative_seconds=cfg.negative_seconds, negative_frames=negative_frames,

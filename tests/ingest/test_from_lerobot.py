@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,7 @@ from lerobot.configs.video import RGBEncoderConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from flowpro_data.ingest.cli import main as ingest_main
+from flowpro_data.ingest.run import staging_dir, staging_lock
 from flowpro_data.ingest.takeovers import operator_runs, split_episode
 from flowpro_data.pairs.cli import main as pairs_main
 from flowpro_data.recipe import load_recipe
@@ -426,6 +428,17 @@ def test_overwrite_replaces_only_a_flowpro_dataset(dagger: tuple[Path, Path, Any
     assert ingest_main(["--from-lerobot", str(dagger[0]), "--out", str(notes), "--overwrite", "-q"]) == 2
     assert f"refusing to overwrite {notes}: it is a directory, not a flowpro dataset" in error_of(capsys)
     assert sorted(p.name for p in notes.iterdir()) == ["keep.txt"]
+
+
+def test_an_import_fails_fast_while_another_run_writes_the_dataset(dagger: tuple[Path, Path, Any, Any],
+                                                                   tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ds"
+    with staging_lock(out, staging_dir(out)):  # what a running flowpro-ingest into the same --out holds
+        assert ingest_main(["--from-lerobot", str(dagger[0]), "--out", str(out), "-q"]) == 2
+        assert f"another flowpro-ingest is writing {out} (pid {os.getpid()})" in error_of(capsys)
+    assert not staging_dir(out).exists() and not out.exists()
+    assert run_cli(tmp_path, dagger[0])[0] == 0  # the lock is gone with its holder
 
 
 def test_overwrite_replaces_the_import_whole(dagger: tuple[Path, Path, Any, Any], tmp_path: Path) -> None:
