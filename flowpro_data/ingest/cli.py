@@ -66,7 +66,7 @@ class IngestArgs:
     append: bool = False
     """Add the logs to an existing dataset."""
     overwrite: bool = False
-    """Replace an existing dataset."""
+    """Replace an existing flowpro dataset (never a directory of other files, never one holding the inputs)."""
     force: bool = False
     """Ingest logs even if their content is already in the dataset."""
     codec: str | None = option(None, choices=VIDEO_CODECS)
