@@ -124,7 +124,9 @@ class RosbagDecoders:
                               f"{' or '.join(expected)}", path=self._path, topic=info.topic)
         typestore = self._bag.typestore
         if info.schema_name not in typestore.fielddefs:
-            raise SchemaError(f"the bag carries no definition of {info.schema_name!r}", path=self._path,
+            raise SchemaError(f"the bag carries no definition of {info.schema_name!r} and it is no standard ROS 2 "
+                              "Humble type: record with ROS 2 Iron or later (bags then store their message "
+                              "definitions), or convert the bag to MCAP with `ros2 bag convert`", path=self._path,
                               topic=info.topic)
         name = info.schema_name
         if info.message_encoding == "ros1":
