@@ -123,12 +123,14 @@ def noise_frames(cam: str, k: int, data: bytes) -> bytes:
     return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
 
 
-def test_a_failing_write_stops_the_ingest_with_the_path_and_the_cause(tmp_path: Path) -> None:
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failing_write_stops_the_ingest_with_the_path_and_the_cause(tmp_path: Path, workers: int) -> None:
     small, big = tmp_path / "0-small.mcap", tmp_path / "1-big.mcap"
     write_log(small, LogSpec(cameras=()), seed=0)
     write_log(big, LogSpec(episodes=8, cameras=()), seed=1)
     out = tmp_path / "ds"
-    args = [str(small), str(big), "--out", str(out), "--report", str(tmp_path / "r.json"), "-q"]
+    args = [str(small), str(big), "--out", str(out), "--report", str(tmp_path / "r.json"), "-q",
+            "--workers", str(workers)]
     # a per-file size cap that the small log's frames.npz (about 14 kB) stays under and the big one's (96 kB) not
     done = _ingest_subprocess(args, preexec=_limit_file_size(40_000), timeout=120)
     assert done.returncode == 2, done.stderr
