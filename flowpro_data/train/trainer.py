@@ -7,8 +7,9 @@ anew each step). Draws stored once per round let a small policy memorise them (4
 0.135 on the stored draws against 1.13 on fresh ones) and made round-0 SFT ignore half of the cube's y
 offset. The reference's losses are computed on the fly under no_grad, on the same draws (rather than a
 bank of stored draws with cached reference losses): exact, no memory per tuple, and one forward pass of
-the reference, which keeps an RPRO step within 1.3x an SFT step of as many chunks
-(bench/train/bench_step.py, bench/RESULTS.md). The draws of step n come from a generator seeded with
+the reference; with the chosen and rejected chunks of a tuple sharing their row of draws
+(``FlowPolicy.chunk_losses(rows=...)``) an RPRO step costs about 1.3x an SFT step of as many chunks
+(1.28-1.31 measured, bench/train/bench_step.py, bench/RESULTS.md). The draws of step n come from a generator seeded with
 (seed, n), so a resumed run draws exactly what the uninterrupted one did, and every process of a
 data-parallel run takes its rows of the same global draw.
 
