@@ -29,7 +29,7 @@ from flowpro_data.errors import QUOTE_LIMIT, DatasetError, FlowproError, OutputE
 from flowpro_data.ingest.part import IngestOptions, build_part_safely, load_part
 from flowpro_data.ingest.record import PartRecord
 from flowpro_data.ingest.source import LogSource, discover_logs
-from flowpro_data.ingest.video import os_cause
+from flowpro_data.ingest.video import os_cause, writing
 from flowpro_data.keys import FLOWPRO_META_PATH, INFO_PATH
 from flowpro_data.recipe import H264_VIDEO, VIDEO_CODECS, Recipe, VideoSettings, inferred_recipe, load_recipe
 
@@ -185,15 +185,18 @@ def staging_lock(out: Path, stage: Path) -> Iterator[None]:
     release the lock file is removed while still held, and a run that locked a removed file retries.
     """
     while True:
-        stage.mkdir(parents=True, exist_ok=True)
         path = stage / LOCK_NAME
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            stage.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:  # e.g. --out under a file, a read-only or full disk
+            raise OutputError(f"cannot write {exc.filename or stage}: {os_cause(exc)}") from exc
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
             os.close(fd)
             if exc.errno not in (errno.EWOULDBLOCK, errno.EACCES):
-                raise
+                raise OutputError(f"cannot lock {path}: {os_cause(exc)}") from exc
             with contextlib.suppress(OSError):
                 pid = path.read_text().strip()
                 raise DatasetError(f"another flowpro-ingest is writing {out} (pid {pid or '?'}); wait for it "
@@ -207,8 +210,9 @@ def staging_lock(out: Path, stage: Path) -> Iterator[None]:
             break
         os.close(fd)  # locked a lock file that its holder removed on release: lock the new one
     try:
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
+        with writing(path):
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
         yield
     finally:
         with contextlib.suppress(OSError):

@@ -173,6 +173,15 @@ def test_a_video_that_fails_to_close_raises_instead_of_hanging(tmp_path: Path) -
     assert str(raised[0]) == f"cannot write {target}: No space left on device"
 
 
+def test_an_output_that_cannot_be_created_is_a_message(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "a.mcap"
+    write_log(log, LogSpec(cameras=()))
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("not a directory")
+    assert ingest_main([str(log), "--out", str(blocker / "ds"), "-q"]) == 2
+    assert f"cannot write {blocker}/.ds.flowpro-staging: Not a directory" in capsys.readouterr().err
+
+
 @pytest.fixture
 def tiny_disk(tmp_path: Path) -> Any:
     """A 2 MiB tmpfs (root only), unmounted afterwards."""
