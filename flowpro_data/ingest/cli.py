@@ -10,6 +10,7 @@ from typing import Any
 
 from flowpro_data.cli_config import ConfigParser, option, project, run_cli
 from flowpro_data.console import setup_logging
+from flowpro_data.ingest.executors import DEFAULT_EXECUTOR, EXECUTORS
 from flowpro_data.recipe import VIDEO_CODECS
 
 DESCRIPTION = """\
@@ -40,6 +41,7 @@ examples:
   flowpro-ingest logs/ --out datasets/pick_v1 --recipe sim_bimanual
   flowpro-ingest new_logs/*.mcap --out datasets/pick_v1 --append --workers 2
   flowpro-ingest demo.mcap --out datasets/sft --task "pick up the cube" --codec h264
+  flowpro-ingest /shared/logs --out datasets/pick_v1 --executor ray --ray-address auto   # after `ray start --head`
   flowpro-ingest --from-lerobot ~/.cache/huggingface/lerobot/me/rollout_pick --out datasets/pick_dagger
 """
 
@@ -61,7 +63,13 @@ class IngestArgs:
     task: str | None = None
     """Task string for logs without episode_start events."""
     workers: int = option(1, metavar="N")
-    """Ingest N logs in parallel processes."""
+    """Ingest N logs in parallel processes (--executor process)."""
+    executor: str = option(DEFAULT_EXECUTOR, choices=tuple(EXECUTORS), help="Where the logs' parts are built: "
+                           + "; ".join(f"{e.name}: {e.help}" for e in EXECUTORS.values()) + ".")
+    """Where the logs' parts are built (the help lists the executors of ``EXECUTORS``)."""
+    ray_address: str | None = option(None, metavar="ADDR")
+    """With --executor ray: the cluster to run on, 'auto' (the one `ray start` started on this machine) or
+    HOST:PORT of its head node (default: $RAY_ADDRESS, else a new local Ray instance)."""
     append: bool = False
     """Add the logs to an existing dataset."""
     overwrite: bool = False
@@ -135,7 +143,7 @@ def _print_outcome(report: Any, report_path: Path, quiet: bool) -> None:
         print(f"flowpro-ingest: report: {report_path}", file=sys.stderr)
 
 
-LOG_ONLY_OPTIONS = ("task", "append", "force", "codec", "workers")
+LOG_ONLY_OPTIONS = ("task", "append", "force", "codec", "workers", "executor", "ray_address")
 
 
 def _check_mode(parser: argparse.ArgumentParser, given: dict[str, Any]) -> None:

@@ -13,16 +13,15 @@ import json
 import logging
 import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
-from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from flowpro_data import __version__
 from flowpro_data.console import get_logger, progress
-from flowpro_data.errors import DatasetError, UsageError
-from flowpro_data.ingest.part import IngestOptions, build_part_safely, load_part
+from flowpro_data.errors import DatasetError, FlowproError, UsageError
+from flowpro_data.ingest.executors import DEFAULT_EXECUTOR, EXECUTORS, ExecutorSettings, PartJob, PartResult, PartRunner
+from flowpro_data.ingest.part import IngestOptions, load_part
 from flowpro_data.ingest.record import PartRecord
 from flowpro_data.ingest.source import LogSource, discover_logs
 from flowpro_data.keys import FLOWPRO_META_PATH, INFO_PATH
@@ -48,6 +47,8 @@ class IngestConfig:
     codec: str | None = None
     report: Path | None = None
     repo_id: str | None = None
+    executor: str = DEFAULT_EXECUTOR
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         if not self.inputs:
@@ -58,6 +59,15 @@ class IngestConfig:
             raise UsageError(f"--workers must be >= 1, got {self.workers}")
         if self.codec is not None and self.codec not in CODECS:
             raise UsageError(f"unknown --codec {self.codec!r}; valid: {', '.join(CODECS)}")
+        executor = EXECUTORS.get(self.executor)
+        if executor is None:
+            raise UsageError(f"unknown --executor {self.executor!r}; valid: {', '.join(EXECUTORS)}")
+        if self.workers != 1 and not executor.takes_workers:
+            raise UsageError(f"--workers does not apply to --executor {self.executor}: it runs one log per CPU of "
+                             "the cluster (start a local one with `ray start --head --num-cpus N` and pass "
+                             "--ray-address auto to use fewer)")
+        if self.ray_address is not None and not executor.takes_ray_address:
+            raise UsageError(f"--ray-address applies to --executor ray, not {self.executor}")
 
 
 @dataclass
@@ -179,44 +189,15 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
         meta_path = out / FLOWPRO_META_PATH
         if meta_path.exists():
             known = {s["sha256"] for s in json.loads(meta_path.read_text())["sources"]}
-    todo: list[tuple[int, LogSource, str, Path]] = []
+    todo: list[PartJob] = []
     seen: dict[str, str] = {}
-    for source in progress(sources, desc="hashing logs", unit="log"):
-        sha = source.sha256()
-        rep = LogReport(source.name, "pending", sha256=sha)
-        reports.append(rep)
-        if sha in known:
-            rep.status = "skipped"
-            rep.warnings.append(f"already in {out} (same content hash {sha[:12]}); pass --force to ingest again")
-            continue
-        if sha in seen and not cfg.force:
-            rep.status = "skipped"
-            rep.warnings.append(f"same content as {seen[sha]} given earlier in this run; skipped")
-            continue
-        repeat = sum(1 for _, _, other, _ in todo if other == sha)
-        seen[sha] = source.name
-        name = sha[:16] + (f"-{repeat}" if repeat else "")
-        todo.append((len(reports) - 1, source, sha, stage / "parts" / name))
-
-    results: dict[int, tuple[Literal["ok"], PartRecord] | tuple[Literal["rejected"], str]] = {}
-    pending = []
-    for i, source, sha, part_dir in todo:
-        loaded = load_part(part_dir)
-        if loaded is not None:
-            results[i] = ("ok", loaded[0])
-            reports[i].resumed = True
-        else:
-            shutil.rmtree(part_dir, ignore_errors=True)
-            pending.append((i, source, sha, part_dir))
-    if cfg.workers > 1 and len(pending) > 1:
-        with ProcessPoolExecutor(max_workers=min(cfg.workers, len(pending)), mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(build_part_safely, s, sha, d, opts): i for i, s, sha, d in pending}
-            for fut in progress(futures, desc="ingesting logs", total=len(futures), unit="log"):
-                results[futures[fut]] = fut.result()
-    else:
-        for i, source, sha, part_dir in progress(pending, desc="ingesting logs", unit="log"):
-            log.info("ingesting %s", source.name)
-            results[i] = build_part_safely(source, sha, part_dir, opts)
+    with EXECUTORS[cfg.executor].open(ExecutorSettings(cfg.workers, cfg.ray_address)) as runner:
+        for source, hashed in zip(sources, runner.hashes(sources), strict=True):
+            if isinstance(hashed, FlowproError):
+                reports.append(LogReport(source.name, "rejected", errors=[str(hashed)]))
+                continue
+            todo_or_skip(source, hashed, reports, todo, seen, known, stage, cfg)
+        results = resume_or_build(todo, runner, opts, reports)
 
     report = IngestReport(dataset=str(out), logs=reports)
     ok_parts: list[tuple[int, Path, PartRecord]] = []
@@ -241,6 +222,46 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
         cfg.report.parent.mkdir(parents=True, exist_ok=True)
         cfg.report.write_text(report.to_json())
     return report
+
+
+def todo_or_skip(source: LogSource, sha: str, reports: list[LogReport], todo: list[PartJob], seen: dict[str, str],
+                 known: set[str], stage: Path, cfg: IngestConfig) -> None:
+    """Report ``source`` skipped (its content is in the dataset, or given twice) or add it to ``todo``."""
+    out = cfg.out
+    rep = LogReport(source.name, "pending", sha256=sha)
+    reports.append(rep)
+    if sha in known:
+        rep.status = "skipped"
+        rep.warnings.append(f"already in {out} (same content hash {sha[:12]}); pass --force to ingest again")
+        return
+    if sha in seen and not cfg.force:
+        rep.status = "skipped"
+        rep.warnings.append(f"same content as {seen[sha]} given earlier in this run; skipped")
+        return
+    repeat = sum(1 for _, _, other, _ in todo if other == sha)
+    seen[sha] = source.name
+    name = sha[:16] + (f"-{repeat}" if repeat else "")
+    todo.append((len(reports) - 1, source, sha, stage / "parts" / name))
+
+
+def resume_or_build(todo: list[PartJob], runner: PartRunner, opts: IngestOptions, reports: list[LogReport]
+                    ) -> dict[int, PartResult]:
+    """Every job's result: the finished part a killed run left in staging (its report marked resumed), else
+    the one the executor builds."""
+    results: dict[int, PartResult] = {}
+    pending = []
+    for job in todo:
+        i, _source, _sha, part_dir = job
+        loaded = load_part(part_dir)
+        if loaded is not None:
+            results[i] = ("ok", loaded[0])
+            reports[i].resumed = True
+        else:
+            shutil.rmtree(part_dir, ignore_errors=True)
+            pending.append(job)
+    for i, result in progress(runner.build(pending, opts), desc="ingesting logs", total=len(pending), unit="log"):
+        results[i] = result
+    return results
 
 
 def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path, PartRecord]], reports: list[LogReport],
