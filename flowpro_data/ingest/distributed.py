@@ -15,7 +15,9 @@ driver, which writes them into its staging directory, part.json last. So:
   kill reuses every such part (keyed by the log's content hash and the settings) and submits only the rest;
 * a **failing log** is reported rejected like with the process executor (the task catches every error of
   the log itself); a task whose worker or node dies is retried once by Ray, then reported rejected with
-  Ray's reason, and the other logs go on;
+  Ray's reason, and the other logs go on. A node that cannot write its temporary directory rejects the log
+  it was building; the driver failing to write the staging directory stops the ingest, keeping the parts
+  it has (as with the process executor);
 * **progress**: one line per finished log on stderr (``[k/N] LOG: ok on HOST in S s``), and the per-log
   summary and JSON report as with any executor.
 
@@ -37,7 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 from flowpro_data import __version__
 from flowpro_data.console import get_logger, progress
-from flowpro_data.errors import FlowproError, LogError, UsageError
+from flowpro_data.errors import FlowproError, LogError, OutputError, UsageError
 from flowpro_data.ingest.executors import PartJob, PartResult
 from flowpro_data.ingest.part import PART_JSON, IngestOptions, build_part_safely
 from flowpro_data.ingest.source import LogSource
@@ -209,7 +211,11 @@ def build_part_task(source: LogSource, sha256: str, part_name: str, opts: Ingest
         return ("rejected", str(LogError(_not_visible(missing), path=source.name))), {}, host
     with tempfile.TemporaryDirectory(prefix="flowpro-part-") as tmp:
         part_dir = Path(tmp) / part_name
-        result = build_part_safely(source, sha256, part_dir, opts)
+        try:
+            result = build_part_safely(source, sha256, part_dir, opts)
+        except OutputError as exc:  # this node's temporary directory, not the dataset: this log only
+            return ("rejected", str(LogError(f"the Ray node {host} could not write the part to its temporary "
+                                             f"directory ({exc})", path=source.name))), {}, host
         files = {}
         if result[0] == "ok":
             files = {p.relative_to(part_dir).as_posix(): p.read_bytes()

@@ -77,14 +77,19 @@ class ProcessRunner:
 
     def build(self, jobs: list[PartJob], opts: IngestOptions) -> Iterator[tuple[int, PartResult]]:
         from flowpro_data.console import get_logger
+        from flowpro_data.errors import FlowproError
         from flowpro_data.ingest.part import build_part_safely
 
         if self.workers > 1 and len(jobs) > 1:
             with ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)), mp_context=get_context("spawn")
                                      ) as pool:
                 futures = {pool.submit(build_part_safely, s, sha, d, opts): i for i, s, sha, d in jobs}
-                for fut in as_completed(futures):
-                    yield futures[fut], fut.result()
+                try:
+                    for fut in as_completed(futures):
+                        yield futures[fut], fut.result()
+                except FlowproError:  # an output error in a worker: start no further log
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
             return
         for i, source, sha, part_dir in jobs:
             get_logger("ingest").info("ingesting %s", source.name)

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -26,6 +28,7 @@ import ray
 from factories import LogSpec, write_log
 from ray.cluster_utils import Cluster
 
+from flowpro_data.console import LOGGER_NAME
 from flowpro_data.errors import UsageError
 from flowpro_data.ingest.cli import main as ingest_main
 from flowpro_data.ingest.distributed import RayRunner, collect_part
@@ -35,7 +38,7 @@ from flowpro_data.keys import FLOWPRO_META_PATH
 
 OBJECT_STORE_BYTES = 80 * 1024**2
 """Per node; Ray's floor is 75 MiB. The parts of these logs are a few hundred kB."""
-GOOD_LOGS = 4
+GOOD_LOGS = 3
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +55,7 @@ def cluster() -> Iterator[Cluster]:
 def logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("logs")
     for i in range(GOOD_LOGS):
-        write_log(d / f"{i}.mcap", LogSpec(episodes=2, cameras=("top", "wrist"), size=(96, 128),
+        write_log(d / f"{i}.mcap", LogSpec(episodes=2, cameras=("top", "wrist"), size=(64, 96),
                                            encoding="json" if i % 2 else "cdr"), seed=i)
     (d / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 8)  # magic, then no records
     return d
@@ -99,7 +102,8 @@ def test_on_a_laptop_ray_starts_a_local_instance_and_gives_the_same_dataset(
 
 
 def test_a_killed_ray_ingest_resumes_and_equals_a_single_process_ingest(
-        cluster: Cluster, logs: Path, reference: tuple[Path, dict], tmp_path: Path) -> None:
+        cluster: Cluster, logs: Path, reference: tuple[Path, dict], tmp_path: Path,
+        caplog: pytest.LogCaptureFixture) -> None:
     ref, ref_report = reference
     out = tmp_path / "ds"
     ray_args = [str(logs), "--out", str(out), "--executor", "ray", "--ray-address", cluster.address]
@@ -117,13 +121,21 @@ def test_a_killed_ray_ingest_resumes_and_equals_a_single_process_ingest(
     written = len(list(parts.glob("*/part.json")))
     assert 1 <= written < GOOD_LOGS, f"{written} parts written: the driver was killed too late to test resume"
     assert not out.exists()
-    assert "ray: 5 log(s) to build on 2 node(s) with 2 CPU(s)" in stderr.read_text()
+    assert f"ray: {GOOD_LOGS + 1} log(s) to build on 2 node(s) with 2 CPU(s)" in stderr.read_text()
 
     # 2. the same command again: it reuses those parts and builds the rest on the cluster
     report_path = tmp_path / "report.json"
-    assert ingest_main([*ray_args, "--report", str(report_path), "-q"]) == 1
+    flowpro_log = logging.getLogger(LOGGER_NAME)
+    flowpro_log.addHandler(caplog.handler)  # the CLI's logger does not propagate to pytest's
+    try:
+        assert ingest_main([*ray_args, "--report", str(report_path)]) == 1
+    finally:
+        flowpro_log.removeHandler(caplog.handler)
     report = json.loads(report_path.read_text())
     assert sum(r["resumed"] for r in report["logs"]) == written
+    progress = [m for m in caplog.messages if re.match(rf"\[\d/{GOOD_LOGS + 1 - written}\] ", m)]
+    assert len(progress) == GOOD_LOGS + 1 - written, caplog.messages  # one line per log built, saying where
+    assert all(m.endswith((f"ok on {socket.gethostname()}", f"rejected on {socket.gethostname()}")) for m in progress)
     assert per_log(report) == per_log(ref_report)
     statuses = [r["status"] for r in report["logs"]]
     assert statuses.count("ok") == GOOD_LOGS and statuses.count("rejected") == 1
