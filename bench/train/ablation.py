@@ -56,8 +56,11 @@ class AblationArgs:
     """The seed of the beta sweep (not a reported seed)."""
     methods: tuple[str, ...] = option(METHODS, parse=comma_separated(str), metavar="M,M,...")
     """Methods to compare (default: every method of objective.METHOD_TABLE)."""
-    betas: tuple[float, ...] = option((1.0, 10.0, 100.0), parse=comma_separated(float), metavar="B,B,...")
-    """betas of the sweep (default 1,10,100)."""
+    betas: tuple[float, ...] = option((1.0, 10.0, 100.0, 360.0, 3600.0, 36000.0), parse=comma_separated(float),
+                                      metavar="B,B,...")
+    """betas of the sweep. Our beta is the paper's divided by H x A = 360 (a mean over the chunk's entries
+    against its sum): the default grid is the old 1, 10, 100 and the same values in the paper's units
+    (x 360)."""
     sweep_rounds: int = 1
     """Rounds of each sweep run."""
     rounds: int = 3

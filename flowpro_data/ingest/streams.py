@@ -18,6 +18,7 @@ import numpy as np
 
 from flowpro_data import profile
 from flowpro_data.errors import JointNameError, MissingTopicError, SchemaError, clip
+from flowpro_data.ingest.compressed_video import VIDEO_FORMATS, VIDEO_SCHEMAS, PacketDecoder, is_keyframe
 from flowpro_data.ingest.reader import ChannelInfo
 from flowpro_data.ingest.source import LogMessages, MessageDecoders
 from flowpro_data.recipe import DEFAULT_MAX_IMAGE_PIXELS, Recipe
@@ -26,8 +27,9 @@ JOINT_STATE_SCHEMAS = (profile.SCHEMA_JOINT_STATE,)
 COMPRESSED_IMAGE_SCHEMAS = (profile.SCHEMA_COMPRESSED_IMAGE, profile.SCHEMA_JSON_COMPRESSED_IMAGE,
                             "foxglove_msgs/msg/CompressedImage")
 RAW_IMAGE_SCHEMAS = ("sensor_msgs/msg/Image", "foxglove.RawImage", "foxglove_msgs/msg/RawImage")
-IMAGE_SCHEMAS = (*COMPRESSED_IMAGE_SCHEMAS, *RAW_IMAGE_SCHEMAS)
-"""What a camera topic may carry: compressed frames (JPEG/PNG) or raw pixels, as ROS 2 or foxglove types."""
+IMAGE_SCHEMAS = (*COMPRESSED_IMAGE_SCHEMAS, *RAW_IMAGE_SCHEMAS, *VIDEO_SCHEMAS)
+"""What a camera topic may carry: compressed frames (JPEG/PNG), raw pixels, or video packets (H.264/H.265),
+as ROS 2 or foxglove types."""
 
 RAW_ENCODINGS: dict[str, tuple[int, int | None]] = {
     "rgb8": (3, cv2.COLOR_RGB2BGR), "bgr8": (3, None), "rgba8": (4, cv2.COLOR_RGBA2BGR),
@@ -78,6 +80,10 @@ class CameraIndex:
     ordinal: np.ndarray
     height: int
     width: int
+    video_format: str | None = None
+    """For compressed video (foxglove CompressedVideo): its format, h264 or h265; None for image cameras."""
+    keyframes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    """For compressed video: the ordinals of the messages that hold a keyframe."""
 
 
 @dataclass(frozen=True)
@@ -300,6 +306,11 @@ class _CamAcc:
     """The channel's schema was checked by decoding one message in full."""
     sizes: dict[tuple[int, int], int] = field(default_factory=dict)
     """(height, width) -> how many kept frames declare it; the most common one sizes the video."""
+    video_format: str | None = None
+    keyframes: list[int] = field(default_factory=list)
+    video_size: tuple[int, int] | None = None
+    """Compressed video: the size of the first frame that decoded (packets declare none)."""
+    video_decoder: PacketDecoder | None = None
 
 
 def camera_topics(recipe: Recipe, topics: list[str]) -> dict[str, str]:
@@ -314,12 +325,18 @@ def camera_topics(recipe: Recipe, topics: list[str]) -> dict[str, str]:
     return dict(sorted(found.items()))
 
 
+INFERRED_CAMERA_SUFFIXES = ("/image_raw", "/video")
+"""Besides /camera/NAME/compressed, the topics that are cameras when the recipe lists none: raw images and
+compressed video."""
+
+
 def inferred_camera_name(topic: str) -> str | None:
-    """NAME for /camera/NAME/compressed or a raw /camera/NAME/image_raw topic (no recipe cameras), else None."""
+    """NAME for /camera/NAME/compressed, /camera/NAME/image_raw or /camera/NAME/video, else None."""
     name = profile.camera_name_from_topic(topic)
-    if name is None and topic.startswith(profile.CAMERA_TOPIC_PREFIX) and topic.endswith("/image_raw"):
-        name = topic[len(profile.CAMERA_TOPIC_PREFIX):-len("/image_raw")] or None
-        name = name if name and "/" not in name else None
+    for suffix in INFERRED_CAMERA_SUFFIXES:
+        if name is None and topic.startswith(profile.CAMERA_TOPIC_PREFIX) and topic.endswith(suffix):
+            name = topic[len(profile.CAMERA_TOPIC_PREFIX):-len(suffix)] or None
+            name = name if name and "/" not in name else None
     return name
 
 
@@ -395,7 +412,8 @@ def collect_streams(reader: LogMessages, recipe: Recipe) -> LogStreams:
             continue
         height, width = max(acc.sizes, key=acc.sizes.__getitem__)  # the most common size; ties: the first
         cameras.append(CameraIndex(acc.name, topic, np.asarray(acc.t, dtype=np.int64),
-                                   np.asarray(acc.ordinal, dtype=np.int64), height, width))
+                                   np.asarray(acc.ordinal, dtype=np.int64), height, width,
+                                   acc.video_format, np.asarray(acc.keyframes, dtype=np.int64)))
     cameras.sort(key=lambda c: c.name)
     for topic, c in counts.items():
         bad = c.duplicate_t + c.non_monotonic_t
@@ -465,6 +483,10 @@ def _add_camera_frame(acc: _CamAcc, decoders: MessageDecoders, info: ChannelInfo
         _add_raw_frame(acc, decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data), ordinal, msg, c, path, warnings,
                        max_pixels)
         return
+    if info.schema_name in VIDEO_SCHEMAS:
+        _add_video_frame(acc, decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data), ordinal, msg, c, path, warnings,
+                         max_pixels)
+        return
     t = -1
     payload: bytes | memoryview | None = None
     if info.message_encoding == "cdr" and info.schema_name == profile.SCHEMA_COMPRESSED_IMAGE:
@@ -506,6 +528,32 @@ def _add_raw_frame(acc: _CamAcc, decoded: Any, ordinal: int, msg: Any, c: TopicC
     """Pass 1 for a raw image: check encoding and size (the pixels are converted in pass 2 only)."""
     shape = raw_image_shape(decoded, acc.topic, path)
     _index_frame(acc, shape, sensor_time_ns(decoded, msg.log_time), ordinal, c, path, warnings, max_pixels)
+
+
+def _add_video_frame(acc: _CamAcc, decoded: Any, ordinal: int, msg: Any, c: TopicCounts, path: str,
+                     warnings: list[str], max_pixels: int) -> None:
+    """Pass 1 for a video packet: its format and keyframe flag; the size from the first frame that decodes
+    (decoding stops there). Packets before it cannot be decoded on their own and count as corrupt."""
+    data, fmt = image_bytes(decoded)
+    fmt = fmt.lower()
+    if fmt not in VIDEO_FORMATS:
+        raise SchemaError(f"compressed video format {clip(repr(fmt))} is not supported; supported: "
+                          f"{', '.join(VIDEO_FORMATS)}", path=path, topic=acc.topic)
+    if acc.video_format is None:
+        acc.video_format = fmt
+    elif fmt != acc.video_format:
+        raise SchemaError(f"compressed video format changed mid-log from {acc.video_format!r} to "
+                          f"{clip(repr(fmt))}", path=path, topic=acc.topic)
+    if data and is_keyframe(data, fmt):
+        acc.keyframes.append(ordinal)
+    if acc.video_size is None and acc.keyframes and data:
+        acc.video_decoder = acc.video_decoder or PacketDecoder(fmt)
+        frames = acc.video_decoder.decode(ordinal, data)
+        if frames:
+            acc.video_size = (int(frames[0][1].shape[0]), int(frames[0][1].shape[1]))
+            acc.video_decoder = None
+    size = acc.video_size if data else None
+    _index_frame(acc, size, sensor_time_ns(decoded, msg.log_time), ordinal, c, path, warnings, max_pixels)
 
 
 def _event(info: ChannelInfo, msg: Any, decoders: MessageDecoders) -> RawEvent:

@@ -105,7 +105,8 @@ class LoopConfig:
     sft_lr: float = option(1e-3, group=SIM)
     """Learning rate of round 0 (cosine-decayed to sft_lr / 4)."""
     sft_k_draws: int = option(1, group=SIM)
-    """Draws per tuple in round 0: plain behaviour cloning needs no shared draws, so more steps for the cost."""
+    """(t, eps) draws per tuple and step in round 0, fresh every step as in every round: behaviour cloning
+    shares them with nothing, so one draw buys more steps for the cost."""
     reference: Reference = option("sft", group=SIM)
     """The frozen reference of preference rounds: the SFT checkpoint, or the previous round's policy."""
     hidden: int = option(256, group=SIM)

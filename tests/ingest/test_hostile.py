@@ -123,12 +123,14 @@ def noise_frames(cam: str, k: int, data: bytes) -> bytes:
     return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
 
 
-def test_a_failing_write_stops_the_ingest_with_the_path_and_the_cause(tmp_path: Path) -> None:
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failing_write_stops_the_ingest_with_the_path_and_the_cause(tmp_path: Path, workers: int) -> None:
     small, big = tmp_path / "0-small.mcap", tmp_path / "1-big.mcap"
     write_log(small, LogSpec(cameras=()), seed=0)
     write_log(big, LogSpec(episodes=8, cameras=()), seed=1)
     out = tmp_path / "ds"
-    args = [str(small), str(big), "--out", str(out), "--report", str(tmp_path / "r.json"), "-q"]
+    args = [str(small), str(big), "--out", str(out), "--report", str(tmp_path / "r.json"), "-q",
+            "--workers", str(workers)]
     # a per-file size cap that the small log's frames.npz (about 14 kB) stays under and the big one's (96 kB) not
     done = _ingest_subprocess(args, preexec=_limit_file_size(40_000), timeout=120)
     assert done.returncode == 2, done.stderr
@@ -149,13 +151,12 @@ def test_a_failing_write_stops_the_ingest_with_the_path_and_the_cause(tmp_path: 
 def test_a_video_that_fails_to_close_raises_instead_of_hanging(tmp_path: Path) -> None:
     """The original hang: the encoder consumed its stop marker, failed in close() and waited for another."""
     target = tmp_path / "top.mp4"
-    target.symlink_to("/dev/full")  # every write fails with ENOSPC; a few small frames stay buffered until close
-    job = CameraJob("top", target, 30, 32, 32, H264_VIDEO, np.arange(5), piece_bounds=[])
+    target.symlink_to("/dev/full")  # every write fails with ENOSPC
+    # one frame: the H.264 encoder holds it back, so the first write (the mp4 header) happens in close()
+    job = CameraJob("top", target, 30, 32, 32, H264_VIDEO, np.arange(1), piece_bounds=[])
     encoder = CameraEncoder(job)
     encoder.start()
-    jpeg = cv2.imencode(".jpg", textured_frame(32, 32, 0))[1].tobytes()
-    for k in range(5):
-        encoder.put(k, jpeg)
+    encoder.put(0, cv2.imencode(".jpg", textured_frame(32, 32, 0))[1].tobytes())
     raised: list[BaseException] = []
 
     def finish() -> None:
@@ -170,6 +171,15 @@ def test_a_video_that_fails_to_close_raises_instead_of_hanging(tmp_path: Path) -
     assert not finisher.is_alive(), "finish() hangs"
     assert len(raised) == 1 and isinstance(raised[0], OutputError)
     assert str(raised[0]) == f"cannot write {target}: No space left on device"
+
+
+def test_an_output_that_cannot_be_created_is_a_message(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "a.mcap"
+    write_log(log, LogSpec(cameras=()))
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("not a directory")
+    assert ingest_main([str(log), "--out", str(blocker / "ds"), "-q"]) == 2
+    assert f"cannot write {blocker}/.ds.flowpro-staging: Not a directory" in capsys.readouterr().err
 
 
 @pytest.fixture
