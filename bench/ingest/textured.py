@@ -50,8 +50,8 @@ def write_textured_log(path: Path, seconds: float, seed: int = 0, height: int = 
     """Write the log to ``path`` (atomically); returns the number of camera messages per camera."""
     rng = np.random.default_rng(seed)
     textures = [scene_texture(rng, height, width) for _ in CAMERAS]
-    n_cam = int(round(seconds * CAMERA_HZ))
-    n_joint = int(round(seconds * JOINT_HZ))
+    n_cam = round(seconds * CAMERA_HZ)
+    n_joint = round(seconds * JOINT_HZ)
     end_ns = T0_NS + int(seconds * 1e9)
     noise = np.empty((height, width, 3), np.float32)
     with Recorder(path, atomic=True, metadata={"task": "move the object", "source": "bench textured"}) as rec:

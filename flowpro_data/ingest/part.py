@@ -17,8 +17,10 @@ from typing import Literal
 
 import numpy as np
 
+from flowpro_data import profile
 from flowpro_data.console import get_logger
 from flowpro_data.errors import FlowproError, LogError, OutputError, clip
+from flowpro_data.ingest.reader import ChannelInfo
 from flowpro_data.ingest.record import PartCamera, PartEpisode, PartIntervention, PartRecord, PieceSpan
 from flowpro_data.ingest.resample import (
     contiguous_runs,
@@ -28,8 +30,14 @@ from flowpro_data.ingest.resample import (
     nearest_index,
 )
 from flowpro_data.ingest.segments import SessionEpisode, plan_episodes
-from flowpro_data.ingest.source import LogMessages, LogSource, open_log
-from flowpro_data.ingest.streams import IMAGE_SCHEMAS, LogStreams, collect_streams, frame_payload
+from flowpro_data.ingest.source import LogMessages, LogSource, MessageDecoders, open_log
+from flowpro_data.ingest.streams import (
+    IMAGE_SCHEMAS,
+    LogStreams,
+    cdr_image_payload,
+    collect_streams,
+    frame_payload,
+)
 from flowpro_data.ingest.video import CameraEncoder, CameraJob, writing
 from flowpro_data.ingest.video_remux import DecodeCamera, RemuxCamera, video_camera
 from flowpro_data.keys import PHASE_AUTONOMOUS, PHASE_CORRECTION, PHASE_ROLLED_BACK
@@ -219,7 +227,8 @@ def _encode_videos(reader: LogMessages, streams: LogStreams, pieces: list[_Piece
     for cam in streams.cameras:
         job = CameraJob(cam.name, part_dir / f"{_safe(cam.name)}.mp4", opts.recipe.fps, cam.height, cam.width,
                         opts.video, np.concatenate([p.cam_src[cam.name] for p in pieces]), bounds,
-                        max_pixels=opts.recipe.limits.max_image_pixels)
+                        max_pixels=opts.recipe.limits.max_image_pixels,
+                        encoder_threads=max(1, len(os.sched_getaffinity(0)) // len(streams.cameras)))
         encoders[cam.name] = (CameraEncoder(job) if cam.video_format is None
                               else video_camera(job, cam.video_format, cam.keyframes, opts.video))
         topic_to_cam[cam.topic] = cam.name
@@ -237,9 +246,7 @@ def _encode_videos(reader: LogMessages, streams: LogStreams, pieces: list[_Piece
             seen[info.topic] = ordinal + 1
             enc = encoders[name]
             if enc.wants(ordinal):
-                data = frame_payload(decoders.for_channel(info, IMAGE_SCHEMAS)(msg.data), info.topic,
-                                     reader.source.name)
-                enc.put(ordinal, data)
+                enc.put(ordinal, _camera_payload(info, msg.data, decoders, reader.source.name))
     except BaseException as exc:  # stop every encoder before raising (a failed one raises from put)
         error = exc
     for enc in encoders.values():
@@ -259,6 +266,17 @@ def _encode_videos(reader: LogMessages, streams: LogStreams, pieces: list[_Piece
         out.append(PartCamera(name=name, file=job.path.name, height=job.height, width=job.width,
                               frames=job.frames_written, stats_samples=tuple(job.stats_files)))
     return out
+
+
+def _camera_payload(info: ChannelInfo, data: bytes, decoders: MessageDecoders, path: str) -> bytes | np.ndarray:
+    """What the camera's encoder takes for one message. A CDR CompressedImage gives its JPEG/PNG bytes
+    straight from the serialized message (as pass 1 reads them): the generic CDR decoder, pure Python, cost
+    about 0.8 ms per 60-KB frame in the thread that feeds every encoder. Other messages are decoded."""
+    if info.message_encoding == "cdr" and info.schema_name == profile.SCHEMA_COMPRESSED_IMAGE:
+        payload = cdr_image_payload(data)
+        if payload is not None:
+            return bytes(payload)  # a copy: a view would keep the whole decompressed chunk alive in the queue
+    return frame_payload(decoders.for_channel(info, IMAGE_SCHEMAS)(data), info.topic, path)
 
 
 SVTAV1_MIN_SIDE = 32

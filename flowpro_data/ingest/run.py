@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import shutil
+import threading
 from collections.abc import Iterator
 from contextlib import closing
 from dataclasses import asdict, dataclass, field, replace
@@ -304,6 +305,7 @@ def _run_locked(cfg: IngestConfig, out: Path, stage: Path) -> IngestReport:
         shutil.rmtree(stage / "parts", ignore_errors=True)
         fp_path.write_text(fingerprint)
 
+    _import_writer_in_background()
     reports: list[LogReport] = []
     known: set[str] = set()
     if append and not cfg.force:
@@ -385,6 +387,18 @@ def resume_or_build(todo: list[PartJob], runner: PartRunner, opts: IngestOptions
         for i, result in progress(built, desc="ingesting logs", total=len(pending), unit="log"):
             results[i] = result
     return results
+
+
+def _import_writer_in_background() -> None:
+    """Start importing the dataset writer (lerobot, torch: about 5 s of CPU) while the logs are read and
+    encoded, instead of after them: on 2 cores the encoders leave part of the machine idle, and the import
+    fills it. A failed import is ignored here: _assemble imports the module again and reports the error."""
+
+    def run() -> None:
+        with contextlib.suppress(Exception):
+            import flowpro_data.ingest.dataset_writer  # noqa: F401
+
+    threading.Thread(target=run, name="import-dataset-writer", daemon=True).start()
 
 
 def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path, PartRecord]], reports: list[LogReport],

@@ -56,11 +56,12 @@ def save_npy(path: Path, array: np.ndarray) -> None:
 class VideoWriter:
     """An mp4 file being written frame by frame at a fixed fps (pts = frame number)."""
 
-    def __init__(self, path: Path, fps: int, height: int, width: int, settings: VideoSettings) -> None:
+    def __init__(self, path: Path, fps: int, height: int, width: int, settings: VideoSettings,
+                 threads: int | None = None) -> None:
         self.path = path
         with writing(path):
             self._container = av.open(str(path), "w")
-        self._stream = self._container.add_stream(settings.codec, rate=fps, options=settings.codec_options())
+        self._stream = self._container.add_stream(settings.codec, rate=fps, options=settings.codec_options(threads))
         self._stream.width = width
         self._stream.height = height
         self._stream.pix_fmt = settings.pix_fmt
@@ -123,6 +124,10 @@ class CameraJob:
     warnings: list[str] = field(default_factory=list)
     stats_files: list[str] = field(default_factory=list)
     max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
+    encoder_threads: int | None = None
+    """Threads of this camera's AV1 encoder (SVT-AV1 ``lp``; None: one per CPU). Cameras are encoded side by
+    side, so each gets its share of the CPUs: SVT-AV1's output does not depend on it, and 3 encoders of one
+    thread each on 2 cores spend about 8 % less CPU than 3 encoders that each start a thread per core."""
     frames_written: int = 0
     error: BaseException | None = None
 
@@ -173,7 +178,7 @@ class CameraEncoder(threading.Thread):
         job = self.job
         writer: VideoWriter | None = None
         try:
-            writer = VideoWriter(job.path, job.fps, job.height, job.width, job.settings)
+            writer = VideoWriter(job.path, job.fps, job.height, job.width, job.settings, job.encoder_threads)
             k, n = 0, len(job.frame_src)
             last_img: np.ndarray | None = None
             replaced = 0
