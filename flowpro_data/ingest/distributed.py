@@ -27,6 +27,7 @@ driver reads no log at all.
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
 import tempfile
@@ -80,14 +81,32 @@ def connect(ray: ModuleType, address: str | None) -> bool:
     if ray.is_initialized():
         return False
     target = ray_address(address)
+    check_reachable(target)
     try:
         ray.init(address=target, include_dashboard=False, logging_level="WARNING",
-                 log_to_driver=log.isEnabledFor(10))  # a worker's own log lines only with -v
+                 log_to_driver=log.isEnabledFor(logging.DEBUG))  # a worker's own log lines only with -v
     except ConnectionError as exc:
         raise UsageError(f"cannot connect to the Ray cluster at {target!r}: {exc}; start one with "
                          "`ray start --head` (then --ray-address auto) or leave --ray-address out for a local "
                          "instance") from None
     return True
+
+
+REACH_TIMEOUT_S = 10.0
+"""How long a HOST:PORT head address may take to accept a TCP connection (Ray itself retries forever)."""
+
+
+def check_reachable(target: str) -> None:
+    """A UsageError when ``target`` is HOST:PORT and nothing listens there: ``ray.init`` would wait forever on
+    a mistyped address or a head that is down."""
+    host, _, port = target.rpartition(":")
+    if not host or not port.isdigit() or "://" in target:
+        return  # "local", "auto", ray:// client addresses: Ray reports those itself
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=REACH_TIMEOUT_S).close()
+    except OSError as exc:
+        raise UsageError(f"cannot reach the Ray head at {target} ({exc.strerror or exc}); is `ray start --head` "
+                         "running there, and is this its GCS port (6379 unless --port was given)?") from None
 
 
 class RayRunner:

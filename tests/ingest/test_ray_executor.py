@@ -71,9 +71,18 @@ def reference(logs: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Pat
 
 
 def file_digests(root: Path) -> dict[str, str]:
-    """sha256 of every file of a dataset but meta/flowpro.json (which holds ingest times)."""
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file() and p.relative_to(root).as_posix() != FLOWPRO_META_PATH}
+    """sha256 of every file of a dataset: parquet and mp4 files by their bytes, JSON files by their content
+    (lerobot writes stats.json's keys in set order, which differs between processes), meta/flowpro.json
+    aside (it holds ingest times; see sources_without_times)."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root).as_posix()
+        if p.is_file() and rel != FLOWPRO_META_PATH:
+            data = p.read_bytes()
+            if p.suffix == ".json":
+                data = json.dumps(json.loads(data), sort_keys=True).encode()
+            out[rel] = hashlib.sha256(data).hexdigest()
+    return out
 
 
 def sources_without_times(root: Path) -> dict:
@@ -144,8 +153,13 @@ def test_a_killed_ray_ingest_resumes_and_equals_a_single_process_ingest(
         broken["errors"][0]
     assert not staging_dir(out).exists()
 
-    # 3. the dataset is the single-process one, byte for byte (same machine, same encoder build)
-    assert file_digests(out) == file_digests(ref)
+    # 3. the dataset is the single-process one: the same data, metadata, stats, interventions and videos (byte
+    # for byte: the same encoder build on the same machine)
+    digests = file_digests(out)
+    assert {"data/chunk-000/file-000.parquet", "meta/interventions.parquet", "meta/stats.json",
+            "meta/episodes/chunk-000/file-000.parquet", "videos/observation.images.top/chunk-000/file-000.mp4"
+            } <= set(digests)
+    assert digests == file_digests(ref)
     assert sources_without_times(out) == sources_without_times(ref)
     episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pandas()
     interventions = pq.read_table(out / "meta/interventions.parquet")
@@ -208,3 +222,18 @@ def test_without_ray_the_executor_is_refused_with_how_to_install_it(monkeypatch:
 def test_options_that_do_not_fit_the_executor_are_refused(kwargs: dict, message: str, tmp_path: Path) -> None:
     with pytest.raises(UsageError, match=re.escape(message)):
         IngestConfig(inputs=("a.mcap",), out=tmp_path / "ds", **kwargs)
+
+
+def test_a_head_address_where_nothing_listens_is_refused_at_once(tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """Ray itself would retry a wrong HOST:PORT forever."""
+    with socket.socket() as s:  # a port that was free a moment ago, closed again: nothing listens on it
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    log = tmp_path / "a.mcap"
+    write_log(log, LogSpec(cameras=()), seed=7)
+    args = [str(log), "--out", str(tmp_path / "ds"), "--executor", "ray", "--ray-address", f"127.0.0.1:{port}"]
+    assert ingest_main(args) == 2
+    assert f"cannot reach the Ray head at 127.0.0.1:{port} (Connection refused); is `ray start --head` running" \
+        in capsys.readouterr().err
+    assert not ray.is_initialized() and not (tmp_path / "ds").exists()
