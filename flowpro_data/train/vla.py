@@ -1,0 +1,316 @@
+"""lerobot's flow-matching VLAs (pi0, pi0.5) as ``FlowLossModel``: RPRO fine-tuning of the policies the
+paper fine-tunes (FlowPRO, Wu et al., arXiv 2606.05468), not only the compact head.
+
+``LerobotFlowAdapter`` wraps a lerobot ``PI0Policy`` / ``PI05Policy`` (``VLA_TABLE`` lists them; install
+``flowpro-data[vla]``) and gives the losses exactly what they need:
+
+* ``prepare(batch)`` runs lerobot's own pre-processor pipeline (``make_pi0_pre_post_processors``: the
+  normalisation with the checkpoint's dataset statistics, the newline and the PaliGemma tokenizer; pi0.5's
+  also discretises the normalised state into the prompt) over raw tuples, once per tuple set, and returns the
+  observation (cameras, language tokens, normalised state) and the normalised chunk.
+* ``encode(state, obs)`` runs the *prefix* (cameras + language) once per tuple, with gradients, and keeps
+  its per-layer key/value cache (``PrefixCache``). In pi0 the prefix attends only to itself (its tokens have
+  attention-mask 0, the suffix's start at 1), so this cache is exactly what the joint training forward
+  computes for the prefix; ``sample_actions`` reuses it the same way over its denoising steps.
+* ``chunk_losses(cond, chunk, t, eps, valid)`` runs only the *suffix* (state, noisy actions, time through the
+  action expert) for every chunk and draw against that cache, through the model's own ``denoise_step``. The
+  chosen and the rejected chunk of a tuple and its K draws share one prefix pass: the gradient of every
+  suffix pass flows back into the one prefix graph. An RPRO step therefore costs one prefix forward/backward
+  per tuple, where lerobot's ``forward`` would recompute it for every chunk and draw.
+
+Conventions. Ours: a_t = (1 - t) eps + t a, t = 1 is data, u = a - eps. lerobot's pi0 (openpi's): x_t =
+time * noise + (1 - time) * actions, time = 1 is noise, u = noise - actions. So time = 1 - t, noise = eps, and
+the velocities differ in sign only, which the squared error does not see: ``chunk_losses`` equals the
+per-element ``F.mse_loss(u_t, v_t)`` of ``PI0Pytorch.forward`` on the same draws (tests/train/test_vla.py
+checks it against lerobot's forward, with ``action_is_pad``). lerobot pads actions to ``max_action_dim`` with
+zeros and draws noise in every padded dimension (its sampler does too), and truncates the loss to the real
+dimensions; ``chunk_losses`` does the same: ``eps`` may be drawn ``noise_dim`` (= max_action_dim) wide, as
+``draw_noise`` does (a narrower eps is zero-padded, which a pretrained pi0 never saw). The loss is averaged
+over each chunk's first ``valid`` steps and the real action dimensions (lerobot's ``action_is_pad`` is the
+complement of that step mask).
+
+The reference. The implicit rewards need the frozen initial weights' losses on the same draws. They are
+computed before training: one no-grad pass of the initial policy over every tuple on its stored draws
+(``objective.reference_losses``, as the compact head's trainer does), so no second copy of the weights is
+held while training; the cost is one forward per tuple and K x 2 floats per tuple. (Holding a frozen second
+copy instead costs 2 bytes per parameter in bf16: 6.6 GB for pi0's 3.3 B parameters.)
+
+Not here: SmolVLA (its constructor downloads the SmolVLM2 configuration from the hub, so it cannot be built
+offline), gradient checkpointing of the language model (transformers turns the prefix cache off under it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from flowpro_data.errors import UsageError
+
+OBS_STATE = "observation.state"
+ACTION = "action"
+TOKENS = "observation.language.tokens"
+TOKEN_MASK = "observation.language.attention_mask"
+
+
+@dataclass(frozen=True)
+class VlaSpec:
+    """One lerobot flow-matching VLA the adapter wraps."""
+
+    name: str
+    policy_class: str
+    """``module:Class`` of the lerobot policy."""
+    processors: str
+    """``module:function`` making lerobot's (pre, post) processor pipelines of that policy."""
+    state_in_suffix: bool
+    """pi0 feeds the normalised state to the action expert (``denoise_step(state, ...)``); pi0.5 tokenises
+    it into the prompt, so its suffix takes no state."""
+    citation: str
+
+
+VLA_TABLE: dict[str, VlaSpec] = {s.name: s for s in (
+    VlaSpec("pi0", "lerobot.policies.pi0.modeling_pi0:PI0Policy",
+            "lerobot.policies.pi0.processor_pi0:make_pi0_pre_post_processors", state_in_suffix=True,
+            citation="Black et al., pi0, arXiv 2410.24164"),
+    VlaSpec("pi05", "lerobot.policies.pi05.modeling_pi05:PI05Policy",
+            "lerobot.policies.pi05.processor_pi05:make_pi05_pre_post_processors", state_in_suffix=False,
+            citation="Physical Intelligence, pi0.5, arXiv 2504.16054"),
+)}
+POLICY_PREFIX = "lerobot:"
+POLICIES: tuple[str, ...] = ("flowpro", *(POLICY_PREFIX + n for n in VLA_TABLE))
+"""``--policy`` values: the compact head, or a lerobot VLA."""
+
+
+def _load(path: str) -> Any:
+    import importlib
+
+    module, name = path.split(":")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except ImportError as exc:
+        raise UsageError(f"{path} needs lerobot's VLA dependencies: pip install 'flowpro-data[vla]' ({exc})") from exc
+
+
+def vla_spec(policy: str) -> VlaSpec:
+    """The table's entry of ``lerobot:NAME`` (or ``NAME``); a UsageError lists the valid ones."""
+    name = policy.removeprefix(POLICY_PREFIX)
+    if name not in VLA_TABLE:
+        raise UsageError(f"unknown lerobot policy {policy!r} (valid: {', '.join(POLICIES[1:])})")
+    return VLA_TABLE[name]
+
+
+def spec_of(policy: nn.Module) -> VlaSpec:
+    """The table's entry of a lerobot policy instance (by its registered name: subclasses count)."""
+    return vla_spec(str(getattr(policy, "name", "")))
+
+
+# ------------------------------------------------------------------------------------------ batch trees
+class _Batched:
+    """A frozen dataclass of tensors (or dicts of tensors) that share a leading batch dimension: indexing,
+    ``repeat_interleave`` and ``torch.cat`` act on every field, so the losses can slice and join it like the
+    compact head's (B, hidden) features."""
+
+    def _map(self, fn: Callable[[Tensor], Tensor]) -> Any:
+        def go(v: Any) -> Any:
+            if v is None:
+                return None
+            if isinstance(v, dict):
+                return {k: fn(x) for k, x in v.items()}
+            if isinstance(v, tuple):
+                return tuple(fn(x) for x in v)
+            return fn(v)
+
+        return replace(self, **{f.name: go(getattr(self, f.name)) for f in fields(self)})  # type: ignore[type-var]
+
+    def __getitem__(self, idx: Any) -> Any:
+        return self._map(lambda x: x[idx])
+
+    def repeat_interleave(self, k: int) -> Any:
+        return self._map(lambda x: x.repeat_interleave(k, dim=0))
+
+    def to(self, device: torch.device | str) -> Any:
+        return self._map(lambda x: x.to(device))
+
+    @classmethod
+    def __torch_function__(cls, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
+        if func is not torch.cat:
+            return NotImplemented
+        parts = list(args[0])
+        dim = (kwargs or {}).get("dim", args[1] if len(args) > 1 else 0)
+        if dim != 0:
+            return NotImplemented
+
+        def join(name: str) -> Any:
+            vals = [getattr(p, name) for p in parts]
+            if vals[0] is None:
+                return None
+            if isinstance(vals[0], dict):
+                return {k: torch.cat([v[k] for v in vals]) for k in vals[0]}
+            if isinstance(vals[0], tuple):
+                return tuple(torch.cat(xs) for xs in zip(*vals, strict=True))
+            return torch.cat(vals)
+
+        return replace(parts[0], **{f.name: join(f.name) for f in fields(parts[0])})
+
+
+@dataclass(frozen=True)
+class VlaObservation(_Batched):
+    """What a VLA sees at a tuple's state, after lerobot's pre-processor: camera frames (B, 3, h, w) float in
+    [0, 1] by lerobot feature key, and the prompt's tokens and mask (B, L)."""
+
+    images: dict[str, Tensor]
+    tokens: Tensor
+    token_mask: Tensor
+
+    def __len__(self) -> int:
+        return int(self.tokens.shape[0])
+
+
+@dataclass(frozen=True)
+class PrefixCache(_Batched):
+    """``encode``'s output: the prefix's per-layer keys and values (B, kv_heads, L, head_dim), its padding
+    mask (B, L) and the padded normalised state (B, max_state_dim) the suffix takes (pi0)."""
+
+    keys: tuple[Tensor, ...]
+    values: tuple[Tensor, ...]
+    pad_masks: Tensor
+    state: Tensor
+
+    def __len__(self) -> int:
+        return int(self.pad_masks.shape[0])
+
+
+# ------------------------------------------------------------------------------------------ the adapter
+class LerobotFlowAdapter(nn.Module):
+    """A lerobot pi0 / pi0.5 policy as ``FlowLossModel`` (see the module docstring)."""
+
+    def __init__(self, policy: nn.Module, preprocessor: Any = None) -> None:
+        super().__init__()
+        self.spec = spec_of(policy)
+        self.policy = policy
+        self.preprocessor = preprocessor
+        cfg = policy.config  # type: ignore[attr-defined]
+        if cfg.gradient_checkpointing:
+            raise UsageError("the prefix cache needs gradient_checkpointing off (transformers disables the cache "
+                             "under it); set policy.gradient_checkpointing=false in the checkpoint's config")
+        self.action_dim = int(cfg.output_features[ACTION].shape[0])
+        self.noise_dim = int(cfg.max_action_dim)
+        self.horizon = int(cfg.chunk_size)
+
+    @classmethod
+    def from_pretrained(cls, path: Path, policy: str | None = None, device: str | None = None,
+                        policy_class: type | None = None) -> LerobotFlowAdapter:
+        """Load a lerobot pretrained directory (config.json + model.safetensors + the processor files that
+        lerobot's trainer writes next to them). ``policy``: the expected ``lerobot:NAME`` (default: what the
+        config says); ``policy_class``: whose ``from_pretrained`` loads it (default: the table's lerobot class)."""
+        from lerobot.configs import PreTrainedConfig
+
+        config = PreTrainedConfig.from_pretrained(path, local_files_only=True)
+        if device is not None:
+            config.device = device
+        spec = vla_spec(policy or config.type)
+        if spec.name != config.type:
+            raise UsageError(f"{path} holds a {config.type!r} policy, not {spec.name!r}")
+        model = (policy_class or _load(spec.policy_class)).from_pretrained(path, config=config, local_files_only=True)
+        from lerobot.processor import PolicyProcessorPipeline
+
+        try:
+            pre = PolicyProcessorPipeline.from_pretrained(path, config_filename="policy_preprocessor.json",
+                                                          local_files_only=True)
+        except Exception as exc:
+            raise UsageError(f"{path} has no usable policy_preprocessor.json (lerobot's trainer writes it with "
+                             f"the dataset statistics): {exc}") from exc
+        return cls(model, pre)
+
+    # ------------------------------------------------------------------------------ preprocessing
+    def prepare(self, batch: Mapping[str, Any]) -> tuple[Tensor, VlaObservation, Tensor | None]:
+        """lerobot's pre-processor over raw tuples: ``batch`` holds ``observation.state`` (B, S), the camera
+        keys (B, 3, h, w) float in [0, 1], ``task`` (B strings) and optionally ``action`` (B, H, A) in dataset
+        units. Returns the normalised state, the observation and the normalised chunk (or None)."""
+        if self.preprocessor is None:
+            raise UsageError("this adapter has no pre-processor (load it with from_pretrained, or pass one)")
+        out = self.preprocessor(dict(batch))
+        cams = [k for k in self.policy.config.image_features if k in out]  # type: ignore[attr-defined]
+        obs = VlaObservation({k: out[k] for k in cams}, out[TOKENS], out[TOKEN_MASK].bool())
+        return out[OBS_STATE], obs, out.get(ACTION)
+
+    def draw_noise(self, n: int, k: int, generator: torch.Generator | None = None) -> Tensor:
+        """eps (n, k, H, noise_dim) ~ N(0, I): every padded action dimension gets noise, as lerobot trains."""
+        return torch.randn(n, k, self.horizon, self.noise_dim, generator=generator)
+
+    # ------------------------------------------------------------------------------ FlowLossModel
+    def encode(self, state: Tensor, images: VlaObservation | None = None) -> PrefixCache:  # type: ignore[override]
+        """The prefix pass (cameras + language) with gradients, as ``sample_actions`` runs it; ``state`` is the
+        normalised state (B, S), ``images`` the ``prepare``d observation."""
+        from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+
+        if images is None:
+            raise ValueError("a VLA needs its observation (cameras and prompt): pass the prepared VlaObservation")
+        pol, model = self.policy, self.policy.model  # type: ignore[attr-defined]
+        imgs, img_masks = pol._preprocess_images(dict(images.images))
+        prefix_embs, pad, att = model.embed_prefix(imgs, img_masks, images.tokens, images.token_mask)
+        att_2d = make_att_2d_masks(pad, att)
+        position_ids = torch.cumsum(pad, dim=1) - 1
+        if hasattr(model, "_prepare_attention_masks_4d"):  # pi0.5 (optionally typed masks)
+            mask_dtype = prefix_embs.dtype if getattr(model, "use_typed_attention_masks", False) else None
+            att_4d = model._prepare_attention_masks_4d(att_2d, dtype=mask_dtype)
+        else:
+            att_4d = prepare_attention_masks_4d(att_2d)
+        pwe = model.paligemma_with_expert
+        pwe.paligemma.model.language_model.config._attn_implementation = "eager"
+        _, cache = pwe.forward(attention_mask=att_4d, position_ids=position_ids, past_key_values=None,
+                               inputs_embeds=[prefix_embs, None], use_cache=True)
+        if cache is None:
+            raise RuntimeError("the language model returned no key/value cache (gradient checkpointing on?)")
+        layers = [(k, v) for k, v, *_ in cache]
+        state = state.to(pad.device)
+        padded_state = pol.prepare_state({OBS_STATE: state}) if self.spec.state_in_suffix else state
+        return PrefixCache(tuple(k for k, _ in layers), tuple(v for _, v in layers), pad, padded_state)
+
+    def velocity(self, cond: PrefixCache, x_t: Tensor, time: Tensor) -> Tensor:
+        """lerobot's velocity (noise - actions direction) at padded x_t (N, H, noise_dim), lerobot time (N,)."""
+        from transformers.cache_utils import DynamicCache
+
+        model = self.policy.model  # type: ignore[attr-defined]
+        cache = DynamicCache(tuple(zip(cond.keys, cond.values, strict=True)))
+        if self.spec.state_in_suffix:
+            return model.denoise_step(state=cond.state, prefix_pad_masks=cond.pad_masks, past_key_values=cache,
+                                      x_t=x_t, timestep=time)
+        return model.denoise_step(prefix_pad_masks=cond.pad_masks, past_key_values=cache, x_t=x_t, timestep=time)
+
+    def chunk_losses(self, cond: PrefixCache, chunk: Tensor, t: Tensor, eps: Tensor,  # type: ignore[override]
+                     valid: Tensor | None = None) -> Tensor:
+        """Per-sample losses (B, K) of normalised chunks (B, H, A) at our times t (B, K) with noise eps
+        (B, K, H, A or noise_dim), averaged over each chunk's first ``valid`` (B,) steps (None: all H) and the
+        real action dimensions: pi0's training loss on the same draws (module docstring)."""
+        from lerobot.policies.common.flow_matching import FlowConvention, make_flow_matching_inputs
+        from lerobot.policies.common.vla_utils import pad_vector
+
+        B, K = t.shape
+        H, A = chunk.shape[1:]
+        device = cond.pad_masks.device
+        actions = pad_vector(chunk.to(device), self.noise_dim)[:, None].expand(B, K, H, self.noise_dim)
+        noise = pad_vector(eps.to(device), self.noise_dim)
+        time = 1 - t.to(device).reshape(B * K)
+        x_t, u_t, model_time = make_flow_matching_inputs(actions.reshape(B * K, H, -1), noise.reshape(B * K, H, -1),
+                                                         time, convention=FlowConvention.NOISE_AT_ONE)
+        v_t = self.velocity(cond.repeat_interleave(K), x_t, model_time)
+        err = (v_t.float() - u_t.float()).pow(2)[..., :A].sum(-1).view(B, K, H)  # (B, K, H): summed over A
+        if valid is None:
+            return err.mean(-1) / A
+        mask = (torch.arange(H, device=device) < valid.to(device)[:, None])[:, None]  # (B, 1, H)
+        return torch.where(mask, err, 0.0).sum(-1) / (valid.to(device).clamp_min(1) * A)[:, None]
+
+    # ------------------------------------------------------------------------------ checkpoints
+    def save_pretrained(self, path: Path) -> Path:
+        """lerobot's pretrained format (config.json + model.safetensors via the policy's ``save_pretrained``,
+        and the processor pipelines), which ``--policy.path`` and ``from_pretrained`` load."""
+        path.mkdir(parents=True, exist_ok=True)
+        self.policy.save_pretrained(path)  # type: ignore[attr-defined]
+        if self.preprocessor is not None:
+            self.preprocessor.save_pretrained(path)
+        return path
