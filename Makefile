@@ -1,6 +1,7 @@
 # flowpro-data: two commands on a fresh machine.
 #   make demo   create .venv (Python 3.12), install everything, run the end-to-end demo on the simulator
-#   make test   create .venv if needed, run the whole test suite
+#   make test   create .venv if needed, add the `vla` extra (lerobot's pi0/pi0.5 dependencies: the VLA tests
+#               need it), run the whole test suite. `make demo` keeps the lean default install.
 SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -8,7 +9,7 @@ PY := $(VENV)/bin/python
 PYTHON312 ?= $(shell command -v python3.12 2>/dev/null || (pyenv which python3.12 2>/dev/null) || echo python3.12)
 DEMO_OUT ?= demo_out
 
-.PHONY: venv demo test lint bench-ingest clean
+.PHONY: venv venv-vla demo test lint bench-ingest clean
 
 $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || $(PYTHON312) -m venv $(VENV)
@@ -16,12 +17,18 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --quiet -e ".[dev]"
 	@touch $@
 
+$(VENV)/.installed-vla: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e ".[dev,vla]"
+	@touch $@
+
 venv: $(VENV)/.installed
+
+venv-vla: $(VENV)/.installed-vla
 
 demo: venv
 	$(PY) -m flowpro_data.demo --out $(DEMO_OUT)
 
-test: venv
+test: venv-vla
 	CI=1 HF_HUB_OFFLINE=1 $(PY) -m ruff check flowpro_data tests bench
 	CI=1 HF_HUB_OFFLINE=1 $(PY) -m pytest -q -p no:cacheprovider
 
