@@ -148,8 +148,8 @@ def tiny_config(kind: str = "pi0", state_dim: int = 5, action_dim: int = 3, chun
     inputs, outputs = features(state_dim, action_dim)
     cls = {"pi0": PI0Config, "pi05": PI05Config}[kind]
     return cls(input_features=inputs, output_features=outputs, chunk_size=chunk_size, n_action_steps=chunk_size,
-               max_state_dim=8, max_action_dim=8, image_resolution=(IMAGE_SIZE, IMAGE_SIZE), dtype=torch.float32,
-               tokenizer_max_length=6, device="cpu")
+               max_state_dim=max(8, state_dim), max_action_dim=max(8, action_dim + 2),  # some padded dims
+               image_resolution=(IMAGE_SIZE, IMAGE_SIZE), dtype=torch.float32, tokenizer_max_length=6, device="cpu")
 
 
 def tiny_policy(kind: str = "pi0", seed: int = 0, **kwargs: Any) -> PI0Policy | PI05Policy:

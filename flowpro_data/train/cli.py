@@ -37,6 +37,8 @@ examples:
   flowpro-train --method dpo --beta 50 --init runs/rpro-s0/round-000/checkpoint \\
       --sft-dataset runs/rpro-s0/round-000/dataset --out runs/dpo-s0
   flowpro-train --dataset datasets/pick_v1 --pairs-round 1 --init ckpt/sft --out runs/real-r1
+  flowpro-train --policy lerobot:pi0 --dataset datasets/pick_v1 --pairs-round 1 --init ckpt/pi0_sft \
+      --out runs/pi0-r1
 """
 
 
@@ -85,6 +87,14 @@ def _offline(cfg: LoopConfig, echo: Callable[[str], None]) -> int:
     assert cfg.dataset is not None and cfg.pairs_round is not None and cfg.init is not None  # LoopConfig checks
     torch.set_num_threads(cfg.torch_threads)
     dist = setup()
+    if cfg.policy != "flowpro":
+        from flowpro_data.train.vla_train import vla_offline_round
+
+        ckpt = vla_offline_round(cfg, dist=dist, echo=echo if dist.is_main else (lambda _m: None))
+        if dist.is_main:
+            plot_rewards(cfg.out / "metrics.jsonl", cfg.out / "rewards.png")
+            echo(f"checkpoint (lerobot pretrained format, --policy.path): {ckpt}")
+        return 0
     ckpt, _sizes = offline_round(cfg.dataset, cfg.pairs_round, cfg.init, cfg.out, cfg.train,
                                  reference=cfg.reference_ckpt, sft=cfg.sft_dataset, dist=dist,
                                  echo=echo if dist.is_main else (lambda _m: None))

@@ -76,12 +76,18 @@ class CameraInput:
     camera: str
     image_size: tuple[int, int]
 
+    def load(self, root: Path, episodes: np.ndarray, frame_index: np.ndarray) -> Tensor:
+        """(N, 3, h, w) uint8 frames of the camera at the tuples' (episode, frame) states of dataset ``root``.
+        Any object with this ``load`` can be a buffer's ``vision`` (``train.vla.VlaInput``: a VLA's cameras
+        and prompts); its result is sliced and concatenated with the tuples."""
+        return tuple_images(root, self.camera, episodes, frame_index, self.image_size)
+
 
 def _images(frames: PolicyFrames, episodes: np.ndarray, frame_index: np.ndarray,
             vision: CameraInput | None) -> Tensor | None:
     if vision is None:
         return None
-    return tuple_images(frames.root, vision.camera, episodes, frame_index, vision.image_size)
+    return vision.load(frames.root, episodes, frame_index)
 
 
 def demonstration_tuples(frames: PolicyFrames, horizon: int, stride: int = 1,

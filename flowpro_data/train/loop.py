@@ -50,6 +50,7 @@ from flowpro_data.train.objective import method_spec
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 from flowpro_data.train.rollout import ChunkPolicy, evaluate
 from flowpro_data.train.trainer import TrainConfig, TupleSet, train_round
+from flowpro_data.train.vla import POLICIES
 
 log = logging.getLogger(__name__)
 
@@ -131,6 +132,9 @@ class LoopConfig:
     """Frozen reference of a preference method (default: --init)."""
     overwrite: bool = option(False, group=OFFLINE)
     """Start a finished or different run in --out afresh instead of refusing (its files are replaced)."""
+    policy: str = option("flowpro", choices=POLICIES, group=TRAINING)
+    """The policy to fine-tune: flowpro (the compact flow-matching head) or a lerobot flow-matching VLA
+    (lerobot:pi0, lerobot:pi05; offline mode only, --init a lerobot pretrained directory; needs the vla extra)."""
     init: Path | None = option(None, metavar="CKPT", group=TRAINING)
     """Start from this checkpoint (simulator mode: an SFT checkpoint, with --sft-dataset; round 0 is
     skipped)."""
@@ -163,6 +167,9 @@ class LoopConfig:
             if missing:
                 problems.append("offline mode needs --dataset, --pairs-round and --init; missing "
                                 + ", ".join(missing))
+        elif self.policy != "flowpro":
+            problems.append(f"policy {self.policy} trains in offline mode only (--dataset D --pairs-round K --init "
+                            "a lerobot pretrained directory)")
         elif (self.init is None) != (self.sft_dataset is None):
             problems.append("init and sft_dataset go together (the SFT checkpoint and the data it was trained on)")
         if problems:

@@ -171,6 +171,19 @@ class VlaObservation(_Batched):
 
 
 @dataclass(frozen=True)
+class VlaRawObservation(_Batched):
+    """A VLA's observation at the tuples' states before lerobot's pre-processor: camera frames (N, 3, h, w)
+    uint8 by lerobot feature key, already at the policy's ``image_resolution`` (lerobot's resize-with-pad,
+    done once at load), and each tuple's task as an index into ``LerobotFlowAdapter.tasks``."""
+
+    images: dict[str, Tensor]
+    task_id: Tensor
+
+    def __len__(self) -> int:
+        return int(self.task_id.shape[0])
+
+
+@dataclass(frozen=True)
 class PrefixCache(_Batched):
     """``encode``'s output: the prefix's per-layer keys and values (B, kv_heads, L, head_dim), its padding
     mask (B, L) and the padded normalised state (B, max_state_dim) the suffix takes (pi0)."""
@@ -197,8 +210,17 @@ class LerobotFlowAdapter(nn.Module):
         if cfg.gradient_checkpointing:
             raise UsageError("the prefix cache needs gradient_checkpointing off (transformers disables the cache "
                              "under it); set policy.gradient_checkpointing=false in the checkpoint's config")
+        if getattr(cfg, "use_relative_actions", False):
+            raise UsageError("relative actions (use_relative_actions) are not supported yet: the chunks are "
+                             "normalised as absolute actions")
+        self.tasks: list[str] = []
+        """Task strings by ``VlaRawObservation.task_id``."""
         self.action_dim = int(cfg.output_features[ACTION].shape[0])
         self.noise_dim = int(cfg.max_action_dim)
+        state_dim = int(cfg.input_features[OBS_STATE].shape[0])
+        if self.action_dim > self.noise_dim or state_dim > cfg.max_state_dim:
+            raise UsageError(f"the policy's action/state widths ({self.action_dim}, {state_dim}) exceed its padded "
+                             f"max_action_dim/max_state_dim ({self.noise_dim}, {cfg.max_state_dim})")
         self.horizon = int(cfg.chunk_size)
 
     @classmethod
@@ -238,18 +260,49 @@ class LerobotFlowAdapter(nn.Module):
         obs = VlaObservation({k: out[k] for k in cams}, out[TOKENS], out[TOKEN_MASK].bool())
         return out[OBS_STATE], obs, out.get(ACTION)
 
+    def task_ids(self, tasks: list[str]) -> Tensor:
+        """(N,) indices of ``tasks`` in ``self.tasks`` (new ones appended)."""
+        for task in tasks:
+            if task not in self.tasks:
+                self.tasks.append(task)
+        return torch.tensor([self.tasks.index(t) for t in tasks], dtype=torch.long)
+
+    def raw_batch(self, state: Tensor, obs: VlaRawObservation, chunk: Tensor | None = None) -> dict[str, Any]:
+        """The batch lerobot's pre-processor takes: state, frames as float in [0, 1], task strings (and the
+        chunk in dataset units)."""
+        batch: dict[str, Any] = {OBS_STATE: state, **{k: v.float() / 255 for k, v in obs.images.items()},
+                                 "task": [self.tasks[i] for i in obs.task_id.tolist()]}
+        if chunk is not None:
+            batch[ACTION] = chunk
+        return batch
+
+    def normalize_actions(self, chunk: Tensor, state: Tensor | None = None) -> Tensor:
+        """Chunks (N, H, A) in dataset units -> lerobot's normalised space, with the normaliser step of the
+        checkpoint's own pre-processor (its dataset statistics)."""
+        from lerobot.processor import NormalizerProcessorStep, TransitionKey
+        from lerobot.processor.converters import create_transition
+
+        steps = [s for s in getattr(self.preprocessor, "steps", []) if isinstance(s, NormalizerProcessorStep)]
+        if not steps:
+            raise UsageError("the checkpoint's pre-processor has no normaliser step")
+        return steps[0](create_transition(action=chunk))[TransitionKey.ACTION]
+
     def draw_noise(self, n: int, k: int, generator: torch.Generator | None = None) -> Tensor:
         """eps (n, k, H, noise_dim) ~ N(0, I): every padded action dimension gets noise, as lerobot trains."""
         return torch.randn(n, k, self.horizon, self.noise_dim, generator=generator)
 
     # ------------------------------------------------------------------------------ FlowLossModel
-    def encode(self, state: Tensor, images: VlaObservation | None = None) -> PrefixCache:  # type: ignore[override]
-        """The prefix pass (cameras + language) with gradients, as ``sample_actions`` runs it; ``state`` is the
-        normalised state (B, S), ``images`` the ``prepare``d observation."""
+    def encode(self, state: Tensor, images: VlaRawObservation | VlaObservation | None = None  # type: ignore[override]
+               ) -> PrefixCache:
+        """The prefix pass (cameras + language) with gradients, as ``sample_actions`` runs it. With a
+        ``VlaRawObservation`` and the raw state (B, S), lerobot's pre-processor runs first (normalisation,
+        tokenizer); with a ``prepare``d ``VlaObservation``, ``state`` is the normalised state."""
         from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 
         if images is None:
-            raise ValueError("a VLA needs its observation (cameras and prompt): pass the prepared VlaObservation")
+            raise ValueError("a VLA needs its observation (cameras and prompt): pass a VlaRawObservation")
+        if isinstance(images, VlaRawObservation):
+            state, images, _ = self.prepare(self.raw_batch(state, images))
         pol, model = self.policy, self.policy.model  # type: ignore[attr-defined]
         imgs, img_masks = pol._preprocess_images(dict(images.images))
         prefix_embs, pad, att = model.embed_prefix(imgs, img_masks, images.tokens, images.token_mask)

@@ -18,7 +18,7 @@ import tiny_pi
 
 from flowpro_data.train.losses import contrastive_term
 from flowpro_data.train.objective import LossWeights, TupleBatch, method_loss, reference_losses
-from flowpro_data.train.vla import LerobotFlowAdapter
+from flowpro_data.train.vla import LerobotFlowAdapter, VlaRawObservation
 
 B, S, A, H = 3, 5, 3, 6
 TASKS = ["pick the red cube", "place the blue cube in the bowl", "open the drawer"]
@@ -34,13 +34,20 @@ def _stats(state: torch.Tensor, action: torch.Tensor) -> dict[str, dict[str, tor
 
 
 def _raw(seed: int = 1) -> dict[str, object]:
+    """A raw batch as lerobot's pre-processor takes it (frames 8-bit values in [0, 1])."""
     g = torch.Generator().manual_seed(seed)
-    batch: dict[str, object] = {k: torch.rand(B, 3, tiny_pi.IMAGE_SIZE, tiny_pi.IMAGE_SIZE, generator=g)
-                                for k in tiny_pi.CAMERAS}
+    batch: dict[str, object] = {k: torch.randint(0, 256, (B, 3, tiny_pi.IMAGE_SIZE, tiny_pi.IMAGE_SIZE),
+                                                 generator=g).float() / 255 for k in tiny_pi.CAMERAS}
     batch["observation.state"] = torch.randn(B, S, generator=g)
     batch["action"] = torch.randn(B, H, A, generator=g)
     batch["task"] = list(TASKS)
     return batch
+
+
+def _raw_obs(ad: LerobotFlowAdapter, raw: dict[str, object]) -> VlaRawObservation:
+    """The same observation as the trainer holds it: uint8 frames and task ids."""
+    return VlaRawObservation({k: (raw[k] * 255).round().to(torch.uint8) for k in tiny_pi.CAMERAS},  # type: ignore[operator]
+                             ad.task_ids(list(raw["task"])))  # type: ignore[call-overload]
 
 
 @pytest.fixture(scope="module")
@@ -88,11 +95,17 @@ def test_chunk_losses_equal_lerobots_training_loss(kind: str, tok_dir: Path) -> 
         ours = ad.chunk_losses(ad.encode(state, obs), chunk, t, eps, valid)
     torch.testing.assert_close(ours, torch.stack(expected, dim=1))
     assert not torch.allclose(ours[:, 0], ours[:, 1])  # the draws matter
+    # the trainer's path: raw state and uint8 frames through the pre-processor, chunks by the normaliser step
+    torch.testing.assert_close(ad.normalize_actions(raw["action"]), chunk)  # type: ignore[arg-type]
+    with torch.no_grad():
+        raw_path = ad.chunk_losses(ad.encode(raw["observation.state"], _raw_obs(ad, raw)), chunk, t, eps, valid)
+    torch.testing.assert_close(raw_path, ours)
 
 
 def _tuple_batch(ad: LerobotFlowAdapter, identical: torch.Tensor, seed: int = 3) -> TupleBatch:
     raw = _raw()
-    state, obs, chosen = ad.prepare(raw)
+    state, obs = raw["observation.state"], _raw_obs(ad, raw)
+    chosen = ad.normalize_actions(raw["action"])  # type: ignore[arg-type]
     g = torch.Generator().manual_seed(seed)
     rejected = torch.where(identical[:, None, None], chosen, chosen + torch.randn(chosen.shape, generator=g))
     K = 2

@@ -1,0 +1,208 @@
+"""One offline round of fine-tuning a lerobot VLA (``flowpro-train --policy lerobot:pi0 --init PRETRAINED_DIR
+--dataset D --pairs-round K``), with any of the six methods (``objective.METHOD_TABLE``).
+
+The tuples come from the same pair tables and batch-mix buffers as the compact head's (``data.round_buffers``),
+with ``VlaInput`` as their observation: each tuple's cameras (the ones the checkpoint's config names; a camera
+the dataset lacks is fed as lerobot feeds a missing one, masked out) resized with lerobot's resize-with-pad
+once at load, and its episode's task string. The chunks are normalised with the checkpoint's own
+pre-processor statistics; every step runs lerobot's pre-processor (tokenizer, state normalisation) on the
+batch and the adapter's prefix-once pass (``vla.LerobotFlowAdapter``).
+
+The reference: its losses on each tuple's stored (t, eps) draws are computed before the first step, from the
+initial weights (or ``--reference-ckpt``), with no graph, ``REFERENCE_BATCH`` tuples at a time, and then the
+optimiser changes the weights in place: no second copy of the model is held while training, at the price of
+draws fixed for the round (as the compact head's trainer does).
+
+Data parallel: under ``accelerate launch`` / torchrun each process takes its slice of the global batch and the
+gradients are averaged (``distributed.Dist``), as the compact head does. lerobot 0.7's refusal of accelerate's
+configuration variables (``LEROBOT_ALLOW_ACCELERATE_ENV``) sits in its own trainer's ``make_accelerator``,
+which this path never calls: it does not apply here.
+
+The result is written with the policy's ``save_pretrained`` (config.json + model.safetensors) plus lerobot's
+processor files, so lerobot's own tools load it (``--policy.path=OUT/checkpoint``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pandas as pd
+import torch
+
+from flowpro_data.console import progress
+from flowpro_data.dataset import read_frame_table, read_info
+from flowpro_data.errors import DatasetError, FlowproError, TrainingDivergedError, UsageError
+from flowpro_data.keys import OBS_IMAGES_PREFIX
+from flowpro_data.train.data import read_policy_frames, round_buffers
+from flowpro_data.train.distributed import Dist
+from flowpro_data.train.mixing import BUFFERS, BatchMixSampler
+from flowpro_data.train.objective import TupleBatch, method_loss, method_spec, reference_losses
+from flowpro_data.train.trainer import concat_tuples, lr_at
+from flowpro_data.train.vision import tuple_images
+from flowpro_data.train.vla import LerobotFlowAdapter, VlaRawObservation
+
+if TYPE_CHECKING:
+    from flowpro_data.train.loop import LoopConfig
+
+REFERENCE_BATCH = 8
+"""Tuples per no-grad reference pass (the prefix of a real pi0 is ~800 tokens through a 2 B model)."""
+
+
+def _native_size(info: dict, key: str) -> tuple[int, int]:
+    feat = info["features"][key]
+    names = list(feat.get("names") or ["height", "width", "channels"])
+    shape = list(feat["shape"])
+    return int(shape[names.index("height")]), int(shape[names.index("width")])
+
+
+def _tasks(root: Path, episodes: np.ndarray, frame_index: np.ndarray) -> list[str]:
+    path = root / "meta" / "tasks.parquet"
+    if not path.exists():
+        raise DatasetError(f"{root} has no {path.relative_to(root)}: a VLA needs each episode's task string")
+    table = pd.read_parquet(path)
+    by_index = {int(i): str(t) for t, i in zip(table.index, table["task_index"], strict=True)}
+    ft = read_frame_table(root, ["task_index"])
+    rows = np.array([ft.episode_start[int(e)] + int(f) for e, f in zip(episodes, frame_index, strict=True)])
+    ids = ft.table["task_index"].to_numpy()[rows] if len(rows) else np.zeros(0, dtype=np.int64)
+    return [by_index[int(i)] for i in ids]
+
+
+@dataclass(frozen=True)
+class VlaInput:
+    """A buffer's ``vision`` for a VLA (see ``data.CameraInput.load``)."""
+
+    adapter: LerobotFlowAdapter
+
+    def load(self, root: Path, episodes: np.ndarray, frame_index: np.ndarray) -> VlaRawObservation:
+        from lerobot.policies.common.vla_utils import resize_with_pad_torch
+
+        info = read_info(root)
+        cfg = self.adapter.policy.config  # type: ignore[attr-defined]
+        h, w = cfg.image_resolution
+        images = {}
+        for key in cfg.image_features:
+            if key not in info["features"]:
+                continue
+            frames = tuple_images(root, key.removeprefix(OBS_IMAGES_PREFIX), episodes, frame_index,
+                                  _native_size(info, key))
+            resized = resize_with_pad_torch(frames.float() / 255, h, w)  # lerobot's float path, then 8 bits again
+            images[key] = (resized * 255).round().to(torch.uint8)
+        if not images:
+            cams = [k for k, v in info["features"].items() if v.get("dtype") == "video"]
+            raise DatasetError(f"{root} has none of the policy's cameras {', '.join(cfg.image_features)} (it has "
+                               f"{', '.join(cams) or 'none'}); rename the dataset's or the checkpoint's features")
+        return VlaRawObservation(images, self.adapter.task_ids(_tasks(root, episodes, frame_index)))
+
+
+def _device() -> torch.device:
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    return torch.device("cpu")
+
+
+def vla_offline_round(cfg: LoopConfig, dist: Dist | None = None, echo: Callable[[str], None] = print,
+                      policy_class: type | None = None) -> Path:
+    """Fine-tune the lerobot pretrained directory ``cfg.init`` on round ``cfg.pairs_round`` of ``cfg.dataset``'s
+    pairs; returns the checkpoint directory (lerobot's format). ``policy_class``: whose ``from_pretrained``
+    loads ``cfg.init`` (default: lerobot's class of ``cfg.policy``; a subclass, e.g. a test's tiny build)."""
+    dist = dist or Dist()
+    assert cfg.dataset is not None and cfg.pairs_round is not None and cfg.init is not None  # LoopConfig checks
+    tcfg, round_k = cfg.train, cfg.pairs_round
+    spec = method_spec(tcfg.method)
+    if tcfg.batch_size % dist.world:
+        raise UsageError(f"batch_size {tcfg.batch_size} must be a multiple of the {dist.world} processes")
+    device = _device()
+    adapter = LerobotFlowAdapter.from_pretrained(cfg.init, cfg.policy, device=str(device), policy_class=policy_class)
+    sft_frames = read_policy_frames(cfg.sft_dataset) if cfg.sft_dataset is not None else None
+    buffers = round_buffers(cfg.dataset, round_k, corrections_only=spec.corrections_only, sft_frames=sft_frames,
+                            vision=VlaInput(adapter))  # type: ignore[arg-type]
+    order = [b for b in BUFFERS if b in buffers and len(buffers[b])]
+    if not order:
+        raise FlowproError(f"round {round_k} of {cfg.dataset} has no training tuples")
+    data = concat_tuples([buffers[b] for b in order])
+    pcfg = adapter.policy.config  # type: ignore[attr-defined]
+    N, H, A = data.chosen.shape
+    want_s = int(pcfg.input_features["observation.state"].shape[0])
+    problems = [f"{what}: the checkpoint takes {want}, the pairs give {got}" for what, want, got in (
+        ("state width", want_s, data.state.shape[1]), ("action width", adapter.action_dim, A),
+        ("chunk steps (chunk_size; build the pairs with this horizon)", adapter.horizon, H)) if want != got]
+    if problems:
+        raise FlowproError(f"{cfg.init} does not fit {cfg.dataset}: " + "; ".join(problems))
+    chosen_n, rejected_n = adapter.normalize_actions(data.chosen), adapter.normalize_actions(data.rejected)
+    g = torch.Generator().manual_seed(tcfg.seed)
+    t = torch.rand(N, tcfg.k_draws, generator=g)
+    eps = adapter.draw_noise(N, tcfg.k_draws, generator=g)
+    ref_w = ref_l = torch.zeros(N)
+    if spec.needs_reference:
+        ref = adapter if cfg.reference_ckpt is None else LerobotFlowAdapter.from_pretrained(
+            cfg.reference_ckpt, cfg.policy, device=str(device), policy_class=policy_class)
+        ref.tasks[:] = adapter.tasks
+        ref.eval()
+        ref_w, ref_l = reference_losses(ref, data.state, chosen_n, rejected_n, data.identical, t, eps,
+                                        batch_size=REFERENCE_BATCH, images=data.images)  # type: ignore[arg-type]
+        del ref
+    sizes = {b: len(buffers[b]) for b in order}
+    echo(f"round {round_k}: {cfg.policy} {tcfg.method} on {', '.join(f'{b} {n}' for b, n in sizes.items())} tuples "
+         f"({device})")
+    sampler = BatchMixSampler(sizes, tcfg.batch_size, max(round_k, 1), tcfg.steps, seed=tcfg.seed)
+    params = [p for p in adapter.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    adapter.train()
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    metrics = open(cfg.out / "metrics.jsonl", "a") if dist.is_main else None  # noqa: SIM115
+    t0 = time.perf_counter()
+    try:
+        for step, idx in enumerate(progress(sampler, desc=f"round {round_k} {tcfg.method}", total=tcfg.steps,
+                                            unit="step", disable=None if dist.is_main else True)):
+            ix = torch.as_tensor(dist.shard(idx))
+
+            def on(x: torch.Tensor, ix: torch.Tensor = ix) -> torch.Tensor:
+                return x[ix].to(device)
+
+            batch = TupleBatch(data.state[ix], on(chosen_n), on(rejected_n), on(data.identical), on(t), on(eps),
+                               on(ref_w), on(ref_l), images=data.images[ix])  # type: ignore[index]
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step, tcfg)
+            out = method_loss(adapter, batch, tcfg.method, tcfg.weights)
+            opt.zero_grad(set_to_none=True)
+            out.loss.backward()
+            dist.average_gradients(params)
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, tcfg.grad_clip)
+            loss = float(out.loss.detach())
+            if not (math.isfinite(loss) and torch.isfinite(grad_norm)):
+                raise TrainingDivergedError(f"round {round_k}, {tcfg.method}: the loss or gradient became {loss} / "
+                                            f"{float(grad_norm)} at step {step}; nothing was saved")
+            opt.step()
+            record = {"round": round_k, "step": step, "method": tcfg.method, "policy": cfg.policy, "loss": loss,
+                      "l_w": float(out.l_w.detach().mean()), "lr": lr_at(step, tcfg), "grad_norm": float(grad_norm)}
+            pref = ~batch.identical
+            if out.r_w is not None and out.r_l is not None and bool(pref.any()):
+                r_w, r_l = out.r_w.detach()[pref], out.r_l.detach()[pref]
+                record |= {"r_w": float(r_w.mean()), "r_l": float(r_l.mean()),
+                           "reward_margin": float((r_w - r_l).mean()),
+                           "preference_accuracy": float((r_w > r_l).float().mean())}
+            if metrics is not None:
+                metrics.write(json.dumps(record) + "\n")
+    finally:
+        if metrics is not None:
+            metrics.close()
+    seconds = time.perf_counter() - t0
+    ckpt = cfg.out / "checkpoint"
+    adapter.policy.save_pretrained(ckpt)  # type: ignore[attr-defined]  # every rank: lerobot gates the writes
+    if dist.is_main:
+        if adapter.preprocessor is not None:
+            adapter.preprocessor.save_pretrained(ckpt)
+        (ckpt / "flowpro_training.json").write_text(json.dumps({
+            "round": round_k, "method": tcfg.method, "policy": cfg.policy, "init": str(cfg.init),
+            "dataset": str(cfg.dataset), "processes": dist.world, "steps": tcfg.steps, "seconds": seconds,
+            "buffers": sizes}, indent=1))
+    dist.barrier()
+    return ckpt
