@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
 
 import yaml
 
-from flowpro_data.errors import NotMcapError, UsageError
+from flowpro_data.errors import NotMcapError, UsageError, clip
 
 FORMAT_MCAP = "mcap"
 FORMAT_ROS1 = "ros1"
@@ -65,6 +65,8 @@ class LogSource:
     name: str
     files: tuple[Path, ...]
     format: str = FORMAT_MCAP
+    warnings: tuple[str, ...] = ()
+    """Problems found while discovering the source (e.g. bag files listed outside the bag), for the report."""
 
     def sha256(self) -> str:
         """Content hash over all files in order (the identity used to skip re-ingesting a log)."""
@@ -113,40 +115,67 @@ class LogMessages(Protocol):
     def make_decoders(self) -> MessageDecoders: ...
 
 
-def open_log(source: LogSource) -> LogMessages:
+def open_log(source: LogSource, max_chunk_bytes: int | None = None) -> LogMessages:
     """A reader for ``source``: LogReader for MCAP, RosbagReader for ROS bags (both offer channels,
-    metadata, problems, messages(), topics() and make_decoders()). Heavy imports happen here."""
+    metadata, problems, messages(), topics() and make_decoders()). Heavy imports happen here.
+    ``max_chunk_bytes``: the MCAP reader's bound on a chunk or record (recipe limits.max_chunk_bytes)."""
     if source.format == FORMAT_MCAP:
         from flowpro_data.ingest.reader import LogReader
 
         for path in source.files:
             found = sniff_format(path)  # an empty or foreign file: a message naming what it is
             if found != FORMAT_MCAP:
-                return open_log(LogSource(source.name, source.files, found))
-        return LogReader(source)
+                return open_log(replace(source, format=found), max_chunk_bytes)
+        return LogReader(source) if max_chunk_bytes is None else LogReader(source, max_chunk_bytes)
     from flowpro_data.ingest.rosbag_reader import RosbagReader
 
     return RosbagReader(source)
 
 
+def _inside(path: Path, root: Path) -> bool:
+    """True when ``path`` (symbolic links followed) lies inside the directory ``root``."""
+    try:
+        return path.resolve().is_relative_to(root.resolve())
+    except (OSError, RuntimeError):  # a symlink loop
+        return False
+
+
 def _bag_source(bag_dir: Path) -> LogSource | None:
-    """A ROS 2 bag directory as a source, in the order metadata.yaml lists its files; None if empty."""
+    """A ROS 2 bag directory as a source, in the order metadata.yaml lists its files; None if empty.
+
+    metadata.yaml is input too: only plain file names inside the bag directory are read; a listed path
+    that leads elsewhere (``../other.mcap``, ``/etc/...``, a symbolic link out of the bag) is not, and is
+    named in a warning.
+    """
     try:
         meta = yaml.safe_load((bag_dir / "metadata.yaml").read_text()) or {}
         info = meta.get("rosbag2_bagfile_information", {}) or {}
     except (OSError, yaml.YAMLError, AttributeError):
         info = {}
-    listed = [bag_dir / Path(p).name for p in info.get("relative_file_paths") or []]
+    listed_raw = info.get("relative_file_paths") or []
+    listed_raw = [str(p) for p in listed_raw] if isinstance(listed_raw, list) else []
+    outside = [p for p in listed_raw if Path(p).name != p or not _inside(bag_dir / p, bag_dir)]
+    listed = [bag_dir / p for p in listed_raw if p not in outside]
     storage = str(info.get("storage_identifier") or "")
     compressed = str(info.get("compression_mode") or "").lower() not in ("", "none")
     existing = tuple(p for p in listed if p.exists())
+
+    def confined(found: list[Path]) -> tuple[Path, ...]:
+        for p in found:
+            if not _inside(p, bag_dir):
+                outside.append(p.name)
+        return tuple(p for p in found if _inside(p, bag_dir))
+
     if storage == "sqlite3" or any(p.suffix == ".db3" for p in existing):
-        files = existing or tuple(sorted(bag_dir.glob("*.db3")))
-        return LogSource(str(bag_dir), files, FORMAT_ROS2_SQLITE3) if files else None
-    if compressed and existing:
-        return LogSource(str(bag_dir), existing, FORMAT_ROS2_ROSBAGS)
-    files = tuple(p for p in existing if p.suffix == ".mcap") or tuple(sorted(bag_dir.glob("*.mcap")))
-    return LogSource(str(bag_dir), files, FORMAT_MCAP) if files else None
+        files, fmt = existing or confined(sorted(bag_dir.glob("*.db3"))), FORMAT_ROS2_SQLITE3
+    elif compressed and existing:
+        files, fmt = existing, FORMAT_ROS2_ROSBAGS
+    else:
+        files = tuple(p for p in existing if p.suffix == ".mcap") or confined(sorted(bag_dir.glob("*.mcap")))
+        fmt = FORMAT_MCAP
+    warnings = (f"ROS 2 bag {bag_dir}: metadata.yaml or a link names {clip(', '.join(outside))}, outside the bag "
+                "directory; not read",) if outside else ()
+    return LogSource(str(bag_dir), files, fmt, warnings) if files else None
 
 
 def discover_logs(inputs: list[str | Path]) -> list[LogSource]:

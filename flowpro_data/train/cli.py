@@ -9,8 +9,9 @@ from collections.abc import Callable
 from flowpro_data.cli_config import ConfigParser, run_cli
 from flowpro_data.console import setup_logging
 from flowpro_data.train.loop import LoopConfig
+from flowpro_data.train.objective import METHODS
 
-DESCRIPTION = """\
+DESCRIPTION = f"""\
 Fine-tune a flow-matching action policy on intervention-and-rollback data (RPRO: FlowPRO, arXiv 2606.05468).
 
 Simulator mode (default): round 0 records expert demonstrations with the built-in simulator and trains
@@ -20,12 +21,14 @@ success rate in- and out-of-distribution. Every stage is skipped when its output
 rerun resumes; training resumes mid-round from its saved state.
 
 Offline mode (--dataset D --pairs-round K --init CKPT): one round of fine-tuning on the pairs
-D/pairs/round-KKK.parquet of an existing dataset (a real robot's), starting from CKPT.
+D/pairs/round-KKK.parquet of an existing dataset (a real robot's), starting from CKPT. RUN/run.json
+records the data, init and settings: rerunning a finished run does nothing (and says so), an interrupted
+one resumes, and a rerun with other data, init, method or settings is refused with the differences
+listed (--overwrite starts it afresh, replacing only the run's own files).
 
-Methods: sft (behaviour cloning on every chosen chunk), dagger (behaviour cloning on the operator's
-corrections and the demonstrations only), dpo (Flow-DPO), dpo_sft, pro (PRO without SFT), rpro
-(lambda_PRO * L_PRO + lambda_SFT * L_SFT). beta is not published and decides a lot: sweep it
-(bench/train/ablation.py does).
+Methods (--method): {", ".join(METHODS)}. beta decides a lot: sweep it per method
+(bench/train/ablation.py does). Our flow-matching loss is a mean over the chunk's H x A entries where the
+paper's norm is a sum, so our beta is the paper's divided by H x A (multiply a published beta by H x A).
 
 Offline mode runs unchanged data-parallel under `accelerate launch --multi_gpu --num_processes N -m
 flowpro_data.train.cli ...` (on a CPU-only machine too: the processes join with gloo) or torchrun.
@@ -95,12 +98,13 @@ def _offline(cfg: LoopConfig, echo: Callable[[str], None]) -> int:
             plot_rewards(cfg.out / "metrics.jsonl", cfg.out / "rewards.png")
             echo(f"checkpoint (lerobot pretrained format, --policy.path): {ckpt}")
         return 0
-    ckpt, _sizes = offline_round(cfg.dataset, cfg.pairs_round, cfg.init, cfg.out, cfg.train,
-                                 reference=cfg.reference_ckpt, sft=cfg.sft_dataset, dist=dist,
-                                 echo=echo if dist.is_main else (lambda _m: None))
+    res = offline_round(cfg.dataset, cfg.pairs_round, cfg.init, cfg.out, cfg.train, reference=cfg.reference_ckpt,
+                        sft=cfg.sft_dataset, dist=dist, echo=echo if dist.is_main else (lambda _m: None),
+                        overwrite=cfg.overwrite)
     if dist.is_main:
-        plot_rewards(cfg.out / "metrics.jsonl", cfg.out / "rewards.png")
-        echo(f"checkpoint: {ckpt}")
+        if not res.finished_before:
+            plot_rewards(cfg.out / "metrics.jsonl", cfg.out / "rewards.png")
+        echo(f"checkpoint: {res.checkpoint}")
     return 0
 
 

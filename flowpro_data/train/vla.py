@@ -29,11 +29,12 @@ dimensions; ``chunk_losses`` does the same: ``eps`` may be drawn ``noise_dim`` (
 over each chunk's first ``valid`` steps and the real action dimensions (lerobot's ``action_is_pad`` is the
 complement of that step mask).
 
-The reference. The implicit rewards need the frozen initial weights' losses on the same draws. They are
-computed before training: one no-grad pass of the initial policy over every tuple on its stored draws
-(``objective.reference_losses``, as the compact head's trainer does), so no second copy of the weights is
-held while training; the cost is one forward per tuple and K x 2 floats per tuple. (Holding a frozen second
-copy instead costs 2 bytes per parameter in bf16: 6.6 GB for pi0's 3.3 B parameters.)
+The reference. The implicit rewards need the frozen initial weights' losses on the same draws. The trainer
+draws (t, eps) anew every step (``trainer.step_draws``) and computes the reference's losses in that step under
+inference mode, so the reference is a second adapter over a copy of the initial weights, in the checkpoint's
+dtype on the same device (``vla_train``): 2 bytes per parameter in bfloat16, 6.6 GB for pi0's 3.3 B
+parameters, and no activations. (The alternative, losses computed once before training on stored draws, holds
+no copy but fixes the draws for the round; the trainer chose fresh draws, issue 10.)
 
 Not here: SmolVLA (its constructor downloads the SmolVLM2 configuration from the hub, so it cannot be built
 offline), gradient checkpointing of the language model (transformers turns the prefix cache off under it).

@@ -8,10 +8,17 @@ once at load, and its episode's task string. The chunks are normalised with the 
 pre-processor statistics; every step runs lerobot's pre-processor (tokenizer, state normalisation) on the
 batch and the adapter's prefix-once pass (``vla.LerobotFlowAdapter``).
 
-The reference: its losses on each tuple's stored (t, eps) draws are computed before the first step, from the
-initial weights (or ``--reference-ckpt``), with no graph, ``REFERENCE_BATCH`` tuples at a time, and then the
-optimiser changes the weights in place: no second copy of the model is held while training, at the price of
-draws fixed for the round (as the compact head's trainer does).
+The draws and the reference, as the compact head's trainer (``trainer.step_draws``): every step draws (t, eps)
+anew from (seed, step), eps ``noise_dim`` (= max_action_dim) wide so lerobot's padded action dimensions get
+noise as its own training gives them, and the frozen reference's losses on those draws are computed under
+inference mode in the same step. The reference is a second copy of the initial weights (or ``--reference-ckpt``)
+in the checkpoint's dtype on the same device: 2 bytes per parameter in bfloat16, 6.6 GB for pi0's 3.3 B
+parameters (13 GB in float32), next to the policy's own weights, gradients and AdamW moments. Its pass keeps no
+activations (inference mode). bench/train/bench_vla_step.py measures the peak.
+
+Chunks shorter than the policy's ``chunk_size`` (pairs built with a shorter horizon) are padded by holding the
+last command, and their valid lengths (contract 3's ``chosen_valid`` / ``rejected_valid``, or the pairs'
+horizon) keep the held steps out of the loss.
 
 Data parallel: under ``accelerate launch`` / torchrun each process takes its slice of the global batch and the
 gradients are averaged (``distributed.Dist``), as the compact head does. lerobot 0.7's refusal of accelerate's
@@ -24,6 +31,8 @@ processor files, so lerobot's own tools load it (``--policy.path=OUT/checkpoint`
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 import math
 import os
@@ -45,16 +54,12 @@ from flowpro_data.train.data import read_policy_frames, round_buffers
 from flowpro_data.train.distributed import Dist
 from flowpro_data.train.mixing import BUFFERS, BatchMixSampler
 from flowpro_data.train.objective import TupleBatch, method_loss, method_spec, reference_losses
-from flowpro_data.train.trainer import concat_tuples, lr_at
+from flowpro_data.train.trainer import concat_tuples, lr_at, step_draws
 from flowpro_data.train.vision import tuple_images
 from flowpro_data.train.vla import LerobotFlowAdapter, VlaRawObservation
 
 if TYPE_CHECKING:
     from flowpro_data.train.loop import LoopConfig
-
-REFERENCE_BATCH = 8
-"""Tuples per no-grad reference pass (the prefix of a real pi0 is ~800 tokens through a 2 B model)."""
-
 
 def _native_size(info: dict, key: str) -> tuple[int, int]:
     feat = info["features"][key]
@@ -132,23 +137,26 @@ def vla_offline_round(cfg: LoopConfig, dist: Dist | None = None, echo: Callable[
     N, H, A = data.chosen.shape
     want_s = int(pcfg.input_features["observation.state"].shape[0])
     problems = [f"{what}: the checkpoint takes {want}, the pairs give {got}" for what, want, got in (
-        ("state width", want_s, data.state.shape[1]), ("action width", adapter.action_dim, A),
-        ("chunk steps (chunk_size; build the pairs with this horizon)", adapter.horizon, H)) if want != got]
+        ("state width", want_s, data.state.shape[1]), ("action width", adapter.action_dim, A)) if want != got]
+    if adapter.horizon < H:
+        problems.append(f"chunk steps: the pairs have {H}, more than the policy's chunk_size {adapter.horizon} "
+                        "(build the pairs with --horizon <= chunk_size)")
     if problems:
         raise FlowproError(f"{cfg.init} does not fit {cfg.dataset}: " + "; ".join(problems))
-    chosen_n, rejected_n = adapter.normalize_actions(data.chosen), adapter.normalize_actions(data.rejected)
-    g = torch.Generator().manual_seed(tcfg.seed)
-    t = torch.rand(N, tcfg.k_draws, generator=g)
-    eps = adapter.draw_noise(N, tcfg.k_draws, generator=g)
-    ref_w = ref_l = torch.zeros(N)
+
+    def held(chunk: torch.Tensor) -> torch.Tensor:  # past the pairs' horizon a chunk holds its last command
+        return torch.cat([chunk, chunk[:, -1:].expand(N, adapter.horizon - H, A)], dim=1)
+
+    chosen_n, rejected_n = adapter.normalize_actions(held(data.chosen)), adapter.normalize_actions(held(data.rejected))
+    full = torch.full((N,), H)
+    chosen_valid = data.chosen_valid if data.chosen_valid is not None else full
+    rejected_valid = data.rejected_valid if data.rejected_valid is not None else full
+    ref = None
     if spec.needs_reference:
-        ref = adapter if cfg.reference_ckpt is None else LerobotFlowAdapter.from_pretrained(
+        ref = copy.deepcopy(adapter) if cfg.reference_ckpt is None else LerobotFlowAdapter.from_pretrained(
             cfg.reference_ckpt, cfg.policy, device=str(device), policy_class=policy_class)
-        ref.tasks[:] = adapter.tasks
-        ref.eval()
-        ref_w, ref_l = reference_losses(ref, data.state, chosen_n, rejected_n, data.identical, t, eps,
-                                        batch_size=REFERENCE_BATCH, images=data.images)  # type: ignore[arg-type]
-        del ref
+        ref.tasks = adapter.tasks  # one task list: the buffers' task ids index it
+        ref.requires_grad_(False).eval()
     sizes = {b: len(buffers[b]) for b in order}
     echo(f"round {round_k}: {cfg.policy} {tcfg.method} on {', '.join(f'{b} {n}' for b, n in sizes.items())} tuples "
          f"({device})")
@@ -163,12 +171,19 @@ def vla_offline_round(cfg: LoopConfig, dist: Dist | None = None, echo: Callable[
         for step, idx in enumerate(progress(sampler, desc=f"round {round_k} {tcfg.method}", total=tcfg.steps,
                                             unit="step", disable=None if dist.is_main else True)):
             ix = torch.as_tensor(dist.shard(idx))
+            t, eps = step_draws(tcfg.seed, step, len(idx), tcfg.k_draws, adapter.horizon, adapter.noise_dim)
+            mine = slice(dist.rank * len(ix), (dist.rank + 1) * len(ix))  # this rank's rows of the global draw
 
             def on(x: torch.Tensor, ix: torch.Tensor = ix) -> torch.Tensor:
                 return x[ix].to(device)
 
-            batch = TupleBatch(data.state[ix], on(chosen_n), on(rejected_n), on(data.identical), on(t), on(eps),
-                               on(ref_w), on(ref_l), images=data.images[ix])  # type: ignore[index]
+            zero = torch.zeros(len(ix), device=device)
+            batch = TupleBatch(data.state[ix], on(chosen_n), on(rejected_n), on(data.identical), t[mine].to(device),
+                               eps[mine].to(device), zero, zero, data.images[ix],  # type: ignore[index]
+                               chosen_valid[ix], rejected_valid[ix])
+            if ref is not None:
+                ref_w, ref_l = reference_losses(ref, batch, spec.uses_rejected)
+                batch = dataclasses.replace(batch, ref_w=ref_w, ref_l=ref_l)
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, tcfg)
             out = method_loss(adapter, batch, tcfg.method, tcfg.weights)

@@ -6,6 +6,8 @@ Needs the ``vla`` extra (lerobot's ``pi`` dependencies); skipped without it.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -111,8 +113,10 @@ def _tuple_batch(ad: LerobotFlowAdapter, identical: torch.Tensor, seed: int = 3)
     K = 2
     t = torch.rand(B, K, generator=g)
     eps = ad.draw_noise(B, K, generator=g)
-    ref_w, ref_l = reference_losses(ad, state, chosen, rejected, identical, t, eps, images=obs)
-    return TupleBatch(state, chosen, rejected, identical, t, eps, ref_w, ref_l, images=obs)
+    valid = torch.tensor([H, 4, 5])
+    batch = TupleBatch(state, chosen, rejected, identical, t, eps, torch.zeros(B), torch.zeros(B), obs, valid, valid)
+    ref_w, ref_l = reference_losses(copy.deepcopy(ad).requires_grad_(False).eval(), batch)  # the initial weights
+    return dataclasses.replace(batch, ref_w=ref_w, ref_l=ref_l)
 
 
 @pytest.mark.parametrize("kind", KINDS)

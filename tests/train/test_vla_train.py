@@ -42,7 +42,8 @@ def camera_pairs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     build_pairs(BuildConfig(dataset=root / "ds", round=1, recipe=recipe, stride=4, horizon=HORIZON, workers=1))
     frames = read_policy_frames(root / "ds")
     state, action = torch.from_numpy(frames.state.copy()), torch.from_numpy(frames.action.copy())
-    config = tiny_pi.tiny_config("pi0", state_dim=state.shape[1], action_dim=action.shape[1], chunk_size=HORIZON)
+    config = tiny_pi.tiny_config("pi0", state_dim=state.shape[1], action_dim=action.shape[1],
+                                  chunk_size=HORIZON + 2)  # the pairs are shorter: held steps, masked out
     config.input_features = {"observation.images.top": PolicyFeature(type=FeatureType.VISUAL,
                                                                      shape=(3, tiny_pi.IMAGE_SIZE, tiny_pi.IMAGE_SIZE)),
                              "observation.state": config.input_features["observation.state"]}
