@@ -12,13 +12,12 @@ The losses and the trainer only talk to ``FlowLossModel``:
   chunks (B, H, A) at times t (B, K) with noise eps (B, K, H, A), averaged over each chunk's first
   ``valid`` (B,) steps (the real ones; None: all H).
 
-lerobot's flow-matching policies can implement it without touching the losses or the trainer: SmolVLA's
-and pi0's ``forward(batch, noise=..., time=...)`` already accept the noise and the time and return the
-per-element MSE against ``noise - actions`` (their sign convention: time 1 is noise). An adapter's
-``encode`` returns the prepared batch (images, language tokens, state) with the prefix KV cache computed
-once; ``chunk_losses`` repeats it K times, calls the model's action expert with ``time = 1 - t`` and
-``noise = eps`` and means the per-element losses over the chunk's valid steps (lerobot's
-``action_is_pad`` is the complement of that mask), which is exactly l(s, a) here.
+lerobot's pi0 and pi0.5 implement it in ``train.vla.LerobotFlowAdapter``, without touching the losses or
+the trainer: its ``encode`` runs lerobot's pre-processor and the prefix (cameras + prompt) once per tuple and
+returns the prefix's key/value cache (``PrefixCache``, which indexes and concatenates like a tensor);
+``chunk_losses`` runs the action expert's suffix against it with ``time = 1 - t`` and ``noise = eps`` (their
+sign convention: time 1 is noise) and means the per-element losses over the chunk's valid steps and real
+action dimensions (lerobot's ``action_is_pad`` is the complement of that mask), which is exactly l(s, a) here.
 """
 
 from __future__ import annotations

@@ -124,6 +124,10 @@ def vla_offline_round(cfg: LoopConfig, dist: Dist | None = None, echo: Callable[
     spec = method_spec(tcfg.method)
     if tcfg.batch_size % dist.world:
         raise UsageError(f"batch_size {tcfg.batch_size} must be a multiple of the {dist.world} processes")
+    ckpt = cfg.out / "checkpoint"
+    if (ckpt / "model.safetensors").exists() and not cfg.overwrite:
+        raise UsageError(f"{cfg.out} already holds a trained checkpoint ({ckpt}); pass --overwrite to train again "
+                         "(a VLA round does not resume mid-round)")
     device = _device()
     adapter = LerobotFlowAdapter.from_pretrained(cfg.init, cfg.policy, device=str(device), policy_class=policy_class)
     sft_frames = read_policy_frames(cfg.sft_dataset) if cfg.sft_dataset is not None else None
@@ -165,7 +169,7 @@ def vla_offline_round(cfg: LoopConfig, dist: Dist | None = None, echo: Callable[
     opt = torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     adapter.train()
     cfg.out.mkdir(parents=True, exist_ok=True)
-    metrics = open(cfg.out / "metrics.jsonl", "a") if dist.is_main else None  # noqa: SIM115
+    metrics = open(cfg.out / "metrics.jsonl", "w") if dist.is_main else None  # noqa: SIM115
     t0 = time.perf_counter()
     try:
         for step, idx in enumerate(progress(sampler, desc=f"round {round_k} {tcfg.method}", total=tcfg.steps,
@@ -210,7 +214,6 @@ def vla_offline_round(cfg: LoopConfig, dist: Dist | None = None, echo: Callable[
         if metrics is not None:
             metrics.close()
     seconds = time.perf_counter() - t0
-    ckpt = cfg.out / "checkpoint"
     adapter.policy.save_pretrained(ckpt)  # type: ignore[attr-defined]  # every rank: lerobot gates the writes
     if dist.is_main:
         if adapter.preprocessor is not None:

@@ -18,6 +18,7 @@ from lerobot.policies.pi0.processor_pi0 import make_pi0_pre_post_processors
 from safetensors.torch import load_file
 from train_fixtures import ROLLOUT_SEED
 
+from flowpro_data.errors import UsageError
 from flowpro_data.pairs.build import BuildConfig, build_pairs
 from flowpro_data.train.cli import main
 from flowpro_data.train.data import read_policy_frames
@@ -75,6 +76,8 @@ def test_offline_round_fine_tunes_a_lerobot_pi0(camera_pairs: tuple[Path, Path],
     back = LerobotFlowAdapter.from_pretrained(ckpt, "lerobot:pi0", policy_class=tiny_pi.TinyPI0Policy)
     assert all(torch.equal(v, after[k]) for k, v in back.policy.state_dict().items() if k in after)
     assert json.loads((ckpt / "config.json").read_text())["type"] == "pi0"
+    with pytest.raises(UsageError, match="--overwrite"):  # a finished run is not silently redone
+        vla_offline_round(cfg, echo=lambda _m: None, policy_class=tiny_pi.TinyPI0Policy)
 
 
 def test_a_lerobot_policy_needs_offline_mode(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
