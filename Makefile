@@ -14,11 +14,11 @@ DEMO_OUT ?= demo_out
 $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || $(PYTHON312) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[dev,distributed]"
 	@touch $@
 
 $(VENV)/.installed-vla: $(VENV)/.installed
-	$(PY) -m pip install --quiet -e ".[dev,vla]"
+	$(PY) -m pip install --quiet -e ".[dev,distributed,vla]"
 	@touch $@
 
 venv: $(VENV)/.installed
