@@ -337,12 +337,18 @@ class LerobotFlowAdapter(nn.Module):
         return model.denoise_step(prefix_pad_masks=cond.pad_masks, past_key_values=cache, x_t=x_t, timestep=time)
 
     def chunk_losses(self, cond: PrefixCache, chunk: Tensor, t: Tensor, eps: Tensor,  # type: ignore[override]
-                     valid: Tensor | None = None) -> Tensor:
+                     valid: Tensor | None = None, rows: Tensor | None = None) -> Tensor:
         """Per-sample losses (B, K) of normalised chunks (B, H, A) at our times t (B, K) with noise eps
         (B, K, H, A or noise_dim), averaged over each chunk's first ``valid`` (B,) steps (None: all H) and the
-        real action dimensions: pi0's training loss on the same draws (module docstring)."""
+        real action dimensions: pi0's training loss on the same draws (module docstring). ``rows``: which row
+        of cond, t and eps each chunk uses (the chosen and rejected chunks of a tuple share its prefix cache
+        and draws); None: chunk n uses row n."""
         from lerobot.policies.common.flow_matching import FlowConvention, make_flow_matching_inputs
         from lerobot.policies.common.vla_utils import pad_vector
+
+        if rows is not None:
+            rows = rows.to(cond.pad_masks.device)
+            cond, t, eps = cond[rows], t[rows.to(t.device)], eps[rows.to(eps.device)]
 
         B, K = t.shape
         H, A = chunk.shape[1:]
