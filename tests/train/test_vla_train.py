@@ -4,6 +4,9 @@ simulated camera dataset, written in lerobot's format and loaded back by lerobot
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -86,3 +89,33 @@ def test_a_lerobot_policy_needs_offline_mode(tmp_path: Path, capsys: pytest.Capt
     with pytest.raises(SystemExit):  # argparse: not one of the choices (SmolVLA cannot be built offline)
         main(["--policy", "lerobot:smolvla", "--out", str(tmp_path / "x"), "-q"])
     assert "lerobot:pi05" in capsys.readouterr().err  # the choices are listed
+
+
+def test_two_gloo_processes_match_one(camera_pairs: tuple[Path, Path], tmp_path: Path) -> None:
+    """Data parallel under ``accelerate launch`` as the compact head: the same global batch and draws, each
+    process its slice, gradients averaged; lerobot's accelerate-environment guard (its own trainer's) is not
+    in this path."""
+    dataset, init = camera_pairs
+    worker = str(Path(__file__).resolve().parents[1] / "vla_dp_worker.py")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "FLOWPRO_NO_PROGRESS": "1"}
+    single = subprocess.run([sys.executable, worker, str(dataset), str(init), str(tmp_path / "one")], env=env,
+                            capture_output=True, text=True, timeout=600)
+    assert single.returncode == 0, single.stderr[-3000:]
+    launch = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
+              "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no",
+              "--main_process_port", "29531", worker, str(dataset), str(init), str(tmp_path / "two")]
+    double = subprocess.run(launch, env=env, capture_output=True, text=True, timeout=600)
+    assert double.returncode == 0, double.stderr[-3000:]
+    meta = [json.loads((tmp_path / r / "checkpoint" / "flowpro_training.json").read_text()) for r in ("one", "two")]
+    assert [m["processes"] for m in meta] == [1, 2]
+    one, two = (load_file(str(tmp_path / r / "checkpoint" / "model.safetensors")) for r in ("one", "two"))
+    before = load_file(str(init / "model.safetensors"))
+    assert one.keys() == two.keys()
+    # SigLIP's attention key biases add q.b to every logit of a query's row, which softmax ignores: their
+    # gradient is zero up to rounding, and AdamW scales that rounding noise into lr-sized steps. The others
+    # must agree to float32 summation order.
+    exact_zero_grad = [k for k in one if k.endswith("k_proj.bias")]
+    assert exact_zero_grad
+    for k in one.keys() - set(exact_zero_grad):
+        torch.testing.assert_close(two[k], one[k], rtol=1e-4, atol=1e-6)
+    assert any(not torch.equal(before[k], two[k]) for k in before)  # it did train
