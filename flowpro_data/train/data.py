@@ -189,10 +189,17 @@ def round_buffers(dataset: Path | None, round_k: int, *, earlier: Sequence[tuple
 
 def normalization_stats(tuples: TupleSet, relative_actions: bool) -> dict[str, torch.Tensor]:
     """Mean and std of the policy input and of the chunk entries (offsets from the state's joints when
-    ``relative_actions``), per action dimension: what FlowPolicy normalises with."""
-    A = tuples.chosen.shape[-1]
+    ``relative_actions``), per action dimension: what FlowPolicy normalises with.
+
+    Only the real steps of each chosen chunk count (``chosen_valid``): the padding past an episode's end
+    repeats the last command and would pull the action statistics towards "hold still"."""
+    H, A = tuples.chosen.shape[1:]
     chunk = tuples.chosen - tuples.state[:, None, :A] if relative_actions else tuples.chosen
-    flat = chunk.reshape(-1, A).double()
+    if tuples.chosen_valid is None:
+        flat = chunk.reshape(-1, A).double()
+    else:
+        real = torch.arange(H)[None, :] < tuples.chosen_valid[:, None].to(torch.long)
+        flat = chunk[real].double()
     state = tuples.state.double()
     return {"state_mean": state.mean(0), "state_std": state.std(0), "action_mean": flat.mean(0),
             "action_std": flat.std(0)}

@@ -97,3 +97,22 @@ def test_a_corrupted_pairs_table_is_named(mini: MiniPipeline, tmp_path: Path) ->
     ds = _copy_with_pairs(mini, tmp_path / "ds", data[: len(data) // 3])
     with pytest.raises(DatasetError, match=rf"^{pairs_path(ds, 1)} is not a readable parquet file \("):
         round_buffers(ds, 1)
+
+
+def test_action_statistics_leave_out_the_padded_steps() -> None:
+    """Two chunks whose real steps move and whose padding holds: the statistics are those of the real steps."""
+    import torch
+
+    from flowpro_data.train.data import normalization_stats
+    from flowpro_data.train.trainer import TupleSet
+
+    chosen = torch.tensor([[[1.0], [3.0], [3.0], [3.0]], [[5.0], [7.0], [7.0], [7.0]]])  # (N=2, H=4, A=1)
+    tuples = TupleSet(state=torch.zeros(2, 1), chosen=chosen, rejected=chosen,
+                      identical=torch.ones(2, dtype=torch.bool), chosen_valid=torch.tensor([2, 2], dtype=torch.int32))
+    stats = normalization_stats(tuples, relative_actions=False)
+    real = torch.tensor([1.0, 3.0, 5.0, 7.0], dtype=torch.float64)
+    assert torch.equal(stats["action_mean"], real.mean().reshape(1))
+    assert torch.equal(stats["action_std"], real.std().reshape(1))
+    unmasked = normalization_stats(TupleSet(state=tuples.state, chosen=chosen, rejected=chosen,
+                                            identical=tuples.identical), relative_actions=False)
+    assert float(unmasked["action_mean"]) == 4.5 and float(stats["action_mean"]) == 4.0
