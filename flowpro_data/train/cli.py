@@ -40,7 +40,7 @@ examples:
   flowpro-train --method dpo --beta 50 --init runs/rpro-s0/round-000/checkpoint \\
       --sft-dataset runs/rpro-s0/round-000/dataset --out runs/dpo-s0
   flowpro-train --dataset datasets/pick_v1 --pairs-round 1 --init ckpt/sft --out runs/real-r1
-  flowpro-train --policy lerobot:pi0 --dataset datasets/pick_v1 --pairs-round 1 --init ckpt/pi0_sft \
+  flowpro-train --policy lerobot:pi0 --dataset datasets/pick_v1 --pairs-round 1 --init ckpt/pi0_sft \\
       --out runs/pi0-r1
 """
 

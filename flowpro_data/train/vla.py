@@ -4,11 +4,12 @@ paper fine-tunes (FlowPRO, Wu et al., arXiv 2606.05468), not only the compact he
 ``LerobotFlowAdapter`` wraps a lerobot ``PI0Policy`` / ``PI05Policy`` (``VLA_TABLE`` lists them; install
 ``flowpro-data[vla]``) and gives the losses exactly what they need:
 
-* ``prepare(batch)`` runs lerobot's own pre-processor pipeline (``make_pi0_pre_post_processors``: the
-  normalisation with the checkpoint's dataset statistics, the newline and the PaliGemma tokenizer; pi0.5's
-  also discretises the normalised state into the prompt) over raw tuples, once per tuple set, and returns the
-  observation (cameras, language tokens, normalised state) and the normalised chunk.
-* ``encode(state, obs)`` runs the *prefix* (cameras + language) once per tuple, with gradients, and keeps
+* ``encode(state, obs)`` first runs lerobot's own pre-processor of the checkpoint (``policy_preprocessor.json``,
+  e.g. ``make_pi0_pre_post_processors``: the normalisation with its dataset statistics, the newline and the
+  PaliGemma tokenizer; pi0.5's also discretises the normalised state into the prompt) on the batch's raw
+  state, uint8 frames and task strings (``VlaRawObservation``); ``normalize_actions`` runs its normaliser step
+  on the chunks, once per tuple set. (``prepare`` gives the pre-processed batch for a caller that wants it.)
+* ``encode`` then runs the *prefix* (cameras + language) once per tuple, with gradients, and keeps
   its per-layer key/value cache (``PrefixCache``). In pi0 the prefix attends only to itself (its tokens have
   attention-mask 0, the suffix's start at 1), so this cache is exactly what the joint training forward
   computes for the prefix; ``sample_actions`` reuses it the same way over its denoising steps.
@@ -25,9 +26,9 @@ per-element ``F.mse_loss(u_t, v_t)`` of ``PI0Pytorch.forward`` on the same draws
 checks it against lerobot's forward, with ``action_is_pad``). lerobot pads actions to ``max_action_dim`` with
 zeros and draws noise in every padded dimension (its sampler does too), and truncates the loss to the real
 dimensions; ``chunk_losses`` does the same: ``eps`` may be drawn ``noise_dim`` (= max_action_dim) wide, as
-``draw_noise`` does (a narrower eps is zero-padded, which a pretrained pi0 never saw). The loss is averaged
-over each chunk's first ``valid`` steps and the real action dimensions (lerobot's ``action_is_pad`` is the
-complement of that step mask).
+``vla_train`` and ``draw_noise`` do (a narrower eps is zero-padded, which a pretrained pi0 never saw). The
+loss is averaged over each chunk's first ``valid`` steps and the real action dimensions (lerobot's
+``action_is_pad`` is the complement of that step mask).
 
 The reference. The implicit rewards need the frozen initial weights' losses on the same draws. The trainer
 draws (t, eps) anew every step (``trainer.step_draws``) and computes the reference's losses in that step under
