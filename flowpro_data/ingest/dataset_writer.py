@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -71,6 +72,22 @@ def image_stats(samples_rgb_chw: np.ndarray) -> dict[str, np.ndarray]:
     """Per-channel stats of sampled (N, 3, H, W) uint8 frames in [0, 1], shaped (3, 1, 1) as lerobot stores them."""
     stats = get_feature_stats(samples_rgb_chw, axis=(0, 2, 3), keepdims=True)
     return {k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in stats.items()}
+
+
+def part_image_stats(record: PartRecord, part_dir: Path) -> dict[tuple[int, str], dict[str, np.ndarray]]:
+    """image_stats of every (episode, camera) of a part, by (episode position, camera name), computed on one
+    thread per CPU: lerobot's stats (quantile histograms included) take ~0.4 s of CPU per episode and camera,
+    most of the assembly, and numpy releases the GIL inside them. Same function, same inputs: same values."""
+    keys = [(p, cam) for p in range(len(record.episodes)) for cam in record.cameras]
+    if not keys:
+        return {}
+
+    def one(key: tuple[int, Any]) -> dict[str, np.ndarray]:
+        p, cam = key
+        return image_stats(np.load(part_dir / cam.stats_samples[p]))
+
+    with ThreadPoolExecutor(max_workers=min(len(keys), len(os.sched_getaffinity(0)))) as pool:
+        return {(p, cam.name): st for (p, cam), st in zip(keys, pool.map(one, keys), strict=True)}
 
 
 def dataset_features(record: PartRecord) -> dict[str, dict[str, Any]]:
@@ -188,6 +205,7 @@ class DatasetAssembler:
         data_path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(self._table(columns), data_path, compression="snappy")
         video_files = self._place_videos(record, part_dir)
+        frame_stats = part_image_stats(record, part_dir)
         for p, ep in enumerate(record.episodes):
             a, b = int(starts[p]), int(starts[p] + lengths[p])
             ep_data = {k: v[a:b] for k, v in columns.items()}
@@ -201,7 +219,7 @@ class DatasetAssembler:
                 metadata[f"videos/{key}/file_index"] = file
                 metadata[f"videos/{key}/from_timestamp"] = a / fps
                 metadata[f"videos/{key}/to_timestamp"] = b / fps
-                stats[key] = image_stats(np.load(part_dir / cam.stats_samples[p]))
+                stats[key] = frame_stats[p, cam.name]
             self.meta.save_episode(first_episode + p, int(lengths[p]), [ep.task], stats, metadata)
         self._add_interventions(record, ivid_map, first_episode)
         self.new_episodes += len(lengths)
