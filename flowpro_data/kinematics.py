@@ -20,6 +20,7 @@ when the model is built); it rounds every configuration the same whatever else i
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from functools import cache
 
 import numpy as np
 import pinocchio as pin
@@ -325,8 +326,9 @@ def _chain_kinematics(chain: _SerialChain, q: FloatArray, n_joints: int, *, jaco
     """
     N = len(q)
     shape = (N, 3)
-    axes = [np.broadcast_to(chain.R_first[:, i], shape) for i in range(3)]
-    p: FloatArray = np.broadcast_to(chain.p_first, shape)
+    # The constants stay (3,) until a joint's motion makes them (N, 3): broadcasting gives the same values.
+    axes = [chain.R_first[:, i] for i in range(3)]
+    p: FloatArray = chain.p_first
     z_world: list[FloatArray] = []
     o_world: list[FloatArray] = []
     for k in range(len(chain.revolute)):
@@ -342,8 +344,11 @@ def _chain_kinematics(chain: _SerialChain, q: FloatArray, n_joints: int, *, jaco
             p = p + axes[2] * qk
         z_world.append(axes[2])
         o_world.append(p)
-    p_ee = p + _combine(axes, chain.p_ee_terms, shape)
-    R_ee = np.stack([_combine(axes, chain.R_ee_terms[i], shape) for i in range(3)], axis=2)
+    p_ee = np.empty(shape)
+    p_ee[:] = p + _combine(axes, chain.p_ee_terms, shape)
+    R_ee = np.empty((N, 3, 3))
+    for i in range(3):
+        R_ee[:, :, i] = _combine(axes, chain.R_ee_terms[i], shape)
     if not jacobian:
         return p_ee, R_ee, None
     J = np.zeros((N, 6, n_joints))
@@ -351,9 +356,9 @@ def _chain_kinematics(chain: _SerialChain, q: FloatArray, n_joints: int, *, jaco
         col = chain.col[k]
         if chain.revolute[k]:
             r = p_ee - o
-            J[:, 0, col] = z[:, 1] * r[:, 2] - z[:, 2] * r[:, 1]
-            J[:, 1, col] = z[:, 2] * r[:, 0] - z[:, 0] * r[:, 2]
-            J[:, 2, col] = z[:, 0] * r[:, 1] - z[:, 1] * r[:, 0]
+            J[:, 0, col] = z[..., 1] * r[:, 2] - z[..., 2] * r[:, 1]
+            J[:, 1, col] = z[..., 2] * r[:, 0] - z[..., 0] * r[:, 2]
+            J[:, 2, col] = z[..., 0] * r[:, 1] - z[..., 1] * r[:, 0]
             J[:, 3:, col] = z
         else:
             J[:, :3, col] = z
@@ -464,6 +469,19 @@ _POLISH_ITERS = 10
 """The last iterations of ``position`` mode correct the position alone."""
 
 
+def _row_norms(v: FloatArray) -> FloatArray:
+    """(N,) |v| of rows v (N, k): ``np.linalg.norm(v, axis=1)``'s own arithmetic, without its dispatch."""
+    return np.sqrt(np.add.reduce(v * v, axis=1))
+
+
+@cache
+def _eye(k: int) -> FloatArray:
+    """The identity matrix of size k, built once (np.eye costs as much as the tiny solve it pads); read only."""
+    eye = np.eye(k)
+    eye.flags.writeable = False
+    return eye
+
+
 def rotation_log(R: FloatArray) -> FloatArray:
     """Rotation vectors (N, 3) (axis * angle, rad, angle in [0, pi]) of rotations R (N, 3, 3): a batched log3.
 
@@ -474,14 +492,18 @@ def rotation_log(R: FloatArray) -> FloatArray:
     """
     R = np.asarray(R, dtype=np.float64)
     cos = (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) / 2.0
-    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=-1)
-    sin = np.linalg.norm(vee, axis=1) / 2.0
+    vee = np.empty((len(R), 3))
+    vee[:, 0] = R[:, 2, 1] - R[:, 1, 2]
+    vee[:, 1] = R[:, 0, 2] - R[:, 2, 0]
+    vee[:, 2] = R[:, 1, 0] - R[:, 0, 1]
+    sin = _row_norms(vee) / 2.0
     theta = np.arctan2(sin, cos)
     small = theta < 1e-4
     k = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, sin)))
     w = k[:, None] * vee
-    near_pi = np.flatnonzero(theta > np.pi - 1e-3)
-    if near_pi.size:
+    near = theta > np.pi - 1e-3
+    if near.any():
+        near_pi = np.flatnonzero(near)
         Rn, c = R[near_pi], cos[near_pi]
         B = (Rn + Rn.transpose(0, 2, 1)) / 2.0 - c[:, None, None] * np.eye(3)
         i = np.argmax(np.diagonal(B, axis1=1, axis2=2), axis=1)
@@ -503,7 +525,10 @@ def _solve_sym3(A: FloatArray, b: FloatArray) -> FloatArray:
     c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
     c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
     det = a00 * c00 + a01 * c01 + a02 * c02
-    adj = np.stack([c00, c01, c02, c01, c11, c12, c02, c12, c22], axis=-1).reshape(-1, 3, 3)
+    adj = np.empty((len(A), 3, 3))
+    adj[:, 0, 0], adj[:, 0, 1], adj[:, 0, 2] = c00, c01, c02
+    adj[:, 1, 0], adj[:, 1, 1], adj[:, 1, 2] = c01, c11, c12
+    adj[:, 2, 0], adj[:, 2, 1], adj[:, 2, 2] = c02, c12, c22
     return (adj @ b) / det[:, None, None]
 
 
@@ -514,7 +539,7 @@ def _damped_solve_batch(J: FloatArray, e: FloatArray, damping: float) -> FloatAr
     how the batched steps leave out joints per problem.
     """
     Jt = J.transpose(0, 2, 1)
-    A = J @ Jt + (damping**2) * np.eye(J.shape[1])
+    A = J @ Jt + (damping**2) * _eye(J.shape[1])
     y = _solve_sym3(A, e[:, :, None]) if J.shape[1] == 3 else np.linalg.solve(A, e[:, :, None])
     return (Jt @ y)[:, :, 0]
 
@@ -565,6 +590,8 @@ def _nullspace_projectors(A: FloatArray) -> FloatArray:
            - G[:, 0, 1] * (G[:, 0, 1] * G[:, 2, 2] - G[:, 1, 2] * G[:, 0, 2])
            + G[:, 0, 2] * (G[:, 0, 1] * G[:, 1, 2] - G[:, 1, 1] * G[:, 0, 2]))
     ok = det > (_NULLSPACE_RCOND**2) * tr**3
+    if ok.all():  # the common case, without the masked copies
+        return _eye(n) - np.ascontiguousarray(At) @ _solve_sym3(G, A)  # At's layout as At[ok]'s
     P = np.empty((N, n, n))
     if ok.any():
         P[ok] = At[ok] @ _solve_sym3(G[ok], A[ok])
@@ -574,7 +601,7 @@ def _nullspace_projectors(A: FloatArray) -> FloatArray:
         keep = s > _NULLSPACE_RCOND * s[:, :1]
         Vk = Vh * keep[:, :, None]
         P[bad] = Vk.transpose(0, 2, 1) @ Vk
-    return np.eye(n) - P
+    return _eye(n) - P
 
 
 def _secondary_step_batch(J1: FloatArray, J2: FloatArray, e2: FloatArray, q: FloatArray, lo: FloatArray,
@@ -589,21 +616,27 @@ def _secondary_step_batch(J1: FloatArray, J2: FloatArray, e2: FloatArray, q: Flo
     free = np.ones((N, n), dtype=bool)
     dq = np.zeros((N, n))
     todo = np.arange(N)
-    for _ in range(n):
-        f = free[todo]
-        mask = f[:, :, None] & f[:, None, :]
-        Nm = _nullspace_projectors(J1[todo] * f[:, None, :]) * mask
-        d = (Nm @ _damped_solve_batch(J2[todo] @ Nm, e2[todo], _SECONDARY_DAMPING)[:, :, None])[:, :, 0]
-        dq[todo] = d
-        qt = q[todo]
+    for pass_ in range(n):
+        if pass_ == 0:  # every problem, every joint free: the masks would multiply by True (exact no-ops)
+            f, qt = free, q
+            Nm = _nullspace_projectors(J1)
+            d = (Nm @ _damped_solve_batch(J2 @ Nm, e2, _SECONDARY_DAMPING)[:, :, None])[:, :, 0]
+            dq[:] = d
+        else:
+            f, qt = free[todo], q[todo]
+            mask = f[:, :, None] & f[:, None, :]
+            Nm = _nullspace_projectors(J1[todo] * f[:, None, :]) * mask
+            d = (Nm @ _damped_solve_batch(J2[todo] @ Nm, e2[todo], _SECONDARY_DAMPING)[:, :, None])[:, :, 0]
+            dq[todo] = d
         pushing = f & (((qt <= lo + 1e-9) & (d < 0)) | ((qt >= hi - 1e-9) & (d > 0)))
         more = pushing.any(axis=1)
         if not more.any():
             break
         free[todo[more]] &= ~pushing[more]
         todo = todo[more]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        room = np.where(dq > 0, (hi - q) / dq, np.where(dq < 0, (lo - q) / dq, np.inf))
+    room = np.full((N, n), np.inf)  # the largest fraction of dq that keeps each joint inside its limits
+    np.divide(hi - q, dq, out=room, where=dq > 0)
+    np.divide(lo - q, dq, out=room, where=dq < 0)
     return np.clip(room.min(axis=1), 0.0, 1.0)[:, None] * dq
 
 
@@ -615,6 +648,8 @@ def _solve_batch(arm: ArmModel, p_target: FloatArray, R_target: FloatArray | Non
     batched FK/Jacobian and one stacked linear solve per iteration; a target leaves the batch when it stops.
     """
     N = len(p_target)
+    if R_target is not None:
+        R_target = np.ascontiguousarray(R_target)  # the layout its row copies had: matmul sees the same
     lo, hi = arm.lower_rad, arm.upper_rad
     w = prm.rot_weight_m_per_rad
     full_pose = mode == "pose" and R_target is not None
@@ -626,18 +661,21 @@ def _solve_batch(arm: ArmModel, p_target: FloatArray, R_target: FloatArray | Non
     for it in range(prm.max_iters + 1):
         if not act.size:
             break
-        qa = q[act]
+        # While every target iterates (always, for one target), rows are views instead of copies. The
+        # values are the same; where a copy fed a matrix product, a contiguous copy still does.
+        rows = slice(None) if len(act) == N else act
+        qa = q[rows]
         p, R, J = arm.ee_poses_and_jacobians(qa)
-        e_p = p_target[act] - p
-        pe = np.linalg.norm(e_p, axis=1)
-        pos_err[act] = pe
+        e_p = p_target[rows] - p
+        pe = _row_norms(e_p)
+        pos_err[rows] = pe
         e_r = None
         if R_target is not None:
-            e_r = rotation_log(R_target[act] @ R.transpose(0, 2, 1))
-            re = np.linalg.norm(e_r, axis=1)
-            rot_err[act] = re
+            e_r = rotation_log(R_target[rows] @ R.transpose(0, 2, 1))
+            re = _row_norms(e_r)
+            rot_err[rows] = re
         if it == prm.max_iters:
-            iters[act] = it
+            iters[rows] = it
             break
         if full_pose:
             assert e_r is not None
@@ -649,32 +687,38 @@ def _solve_batch(arm: ArmModel, p_target: FloatArray, R_target: FloatArray | Non
         else:
             # Position first; the orientation (if given) only in the position task's null space,
             # in short steps; the last iterations polish the position alone.
-            dq = np.zeros_like(qa)
+            dq = np.zeros(qa.shape)
             need = pe >= prm.tol_pos_m
             if need.any():
-                dq[need] = _limited_step_batch(J[need, :3], e_p[need], qa[need], lo, hi, prm.damping)
+                nd = slice(None) if need.all() else need  # _limited_step_batch copies its rows itself
+                dq[nd] = _limited_step_batch(J[nd, :3], e_p[nd], qa[nd], lo, hi, prm.damping)
             secondary = np.zeros(len(act), dtype=bool)
             if e_r is not None and it < prm.max_iters - _POLISH_ITERS:
                 secondary = ~secondary_done[act]
             if secondary.any():
                 assert e_r is not None
-                s = np.flatnonzero(secondary)
-                Jr = J[s, 3:]
-                dq2 = _secondary_step_batch(J[s, :3], Jr, e_r[s] - (Jr @ dq[s, :, None])[:, :, 0], qa[s] + dq[s],
-                                            lo, hi)
+                s: slice | NDArray[np.intp] = slice(None) if secondary.all() else np.flatnonzero(secondary)
+                Jr = np.ascontiguousarray(J[s, 3:])
+                e2 = e_r[s] - (Jr @ np.ascontiguousarray(dq[s, :, None]))[:, :, 0]
+                dq2 = _secondary_step_batch(np.ascontiguousarray(J[s, :3]), Jr, e2, qa[s] + dq[s], lo, hi)
                 size = np.abs(dq2).max(axis=1)
                 finished = size < _SECONDARY_STEP_TOL
-                secondary_done[act[s[finished]]] = True
+                secondary_done[act[s][finished]] = True
                 big = ~finished
-                dq[s[big]] += dq2[big] * np.minimum(1.0, _SECONDARY_MAX_STEP_RAD / size[big])[:, None]
+                dq[big if isinstance(s, slice) else s[big]] += (
+                    dq2[big] * np.minimum(1.0, _SECONDARY_MAX_STEP_RAD / size[big])[:, None])
             stop = (pe < prm.tol_pos_m) & ~secondary
             go = ~stop
-            dq = dq[go]
+            if not go.all():
+                dq = dq[go]
         iters[act[stop]] = it
         step = np.abs(dq).max(axis=1, initial=0.0)
         dq *= np.where(step > prm.max_step_rad, prm.max_step_rad / np.maximum(step, 1e-300), 1.0)[:, None]
-        act = act[go]
-        q[act] = np.clip(qa[go] + dq, lo, hi)
+        if go.all():
+            q[rows] = np.clip(qa + dq, lo, hi)
+        else:
+            act = act[go]
+            q[act] = np.clip(qa[go] + dq, lo, hi)
     if full_pose:
         residual = np.hypot(pos_err, w * rot_err)
         ok = (pos_err < prm.tol_pos_m) & (rot_err < prm.tol_rot_rad)
@@ -744,4 +788,6 @@ def solve_ik(arm: ArmModel, p_world_target: FloatArray, R_world_target: FloatArr
         q_prev = steps[-1].q_rad
     if not steps:
         return _solve_batch(arm, p_t, R_t, np.zeros((0, arm.n_joints)), mode, prm)
+    if len(steps) == 1:  # one target (the simulator's per-step call): nothing to join
+        return steps[0]
     return IkResult(*(np.concatenate([getattr(r, f.name) for r in steps]) for f in fields(IkResult)))

@@ -163,8 +163,11 @@ def ee_yaw(R_world_ee: FloatArray) -> float:
 
 
 def track(arm: ArmModel, p_world_m: FloatArray, yaw_rad: float, q_seed: FloatArray) -> FloatArray:
-    """Joint targets (n,) rad for an EE target: position-priority IK seeded from ``q_seed``."""
-    sol = solve_ik(arm, np.asarray(p_world_m)[None], down_rotation(yaw_rad)[None], q_seed, mode="position",
+    """Joint targets (n,) rad for an EE target: IK in the arm's recipe mode, seeded from ``q_seed``.
+
+    The simulator's SO-101 arms are ``position`` (position first, the orientation in its null space).
+    """
+    sol = solve_ik(arm, np.asarray(p_world_m)[None], down_rotation(yaw_rad)[None], q_seed, mode=arm.ik_mode,
                    params=TRACKING_IK)
     return sol.q_rad[0]
 
