@@ -314,14 +314,7 @@ class SimLoop:
         if not ckpt.exists():
             policy, _ = load_checkpoint(previous)
             if not is_dataset(d / "dataset"):
-                self.echo(f"round {k}: rolling out the round-{k - 1} policy for {cfg.rollout_episodes} episodes")
-                rec.rollout_successes, rec.interventions = record(
-                    d / "logs", self.recipe, mode="rollout", episodes=cfg.rollout_episodes,
-                    seed=cfg.seed * 10 + 2 + k, time_limit_s=cfg.time_limit_s, resolution=cfg.camera_resolution,
-                    policy=lambda sim: ChunkPolicy.for_sim(policy, sim, self.recipe.fps, cfg.camera_resolution,
-                                                           seed=cfg.seed * 10 + k,
-                                                           noise_scale=cfg.rollout_noise_scale))
-                ingest(d / "logs", d / "dataset", self.recipe, cfg.workers)
+                rec.rollout_successes, rec.interventions = self.collect(k, policy)
             buffers = self.buffers(k, d / "dataset")
             rec.tuples = {b: len(v) for b, v in buffers.items()}
             reference = None
@@ -336,6 +329,21 @@ class SimLoop:
         rec.evals = self.evaluate(k, ckpt)
         self.records.append(rec)
         return ckpt
+
+    def collect(self, k: int, policy: FlowPolicy) -> tuple[int, int]:
+        """Round k's data: ``policy`` (the round-(k-1) policy) rolled out with the operator intervening,
+        recorded to round-00K/logs and ingested into round-00K/dataset. Returns (successes, interventions).
+        Its placements and noise depend on the seed and k only, so runs of one seed that start from the same
+        checkpoint collect the same round-1 data (bench.train.ablation records it once and shares it)."""
+        cfg, d = self.cfg, round_dir(self.cfg.out, k)
+        self.echo(f"round {k}: rolling out the round-{k - 1} policy for {cfg.rollout_episodes} episodes")
+        counts = record(d / "logs", self.recipe, mode="rollout", episodes=cfg.rollout_episodes,
+                        seed=cfg.seed * 10 + 2 + k, time_limit_s=cfg.time_limit_s, resolution=cfg.camera_resolution,
+                        policy=lambda sim: ChunkPolicy.for_sim(policy, sim, self.recipe.fps, cfg.camera_resolution,
+                                                               seed=cfg.seed * 10 + k,
+                                                               noise_scale=cfg.rollout_noise_scale))
+        ingest(d / "logs", d / "dataset", self.recipe, cfg.workers)
+        return counts
 
     def buffers(self, k: int, dataset: Path) -> dict[str, TupleSet]:
         from flowpro_data.pairs.build import BuildConfig, build_pairs
