@@ -142,7 +142,7 @@ class AblationArgs:
     """Steps of round 0 (SFT)."""
     sft_k_draws: int = 1
     """(t, eps) draws per sample and step in round 0."""
-    rollout_episodes: int = 40
+    rollout_episodes: int = 80
     """Policy rollouts per round (the data budget: see the interventions in the report)."""
     rollout_noise_scale: float = 1.0
     """Initial-noise scale of the training rollouts."""
@@ -220,15 +220,17 @@ class CostModel:
 
     demo_s: float = 1.2
     """One expert demonstration recorded and ingested."""
-    sft_step_s: float = 0.035
-    """One round-0 step (batch 64, one draw per sample; scales with the draws)."""
-    round_step_s: float = 0.06
+    sft_step_s: float = 0.014
+    """One round-0 step (batch 64, one draw per sample)."""
+    sft_extra_draw_s: float = 0.002
+    """What each further draw per sample adds to a round-0 step (the encoder runs once per sample)."""
+    round_step_s: float = 0.03
     """One step of a later round (batch 64, K = 4 draws, a preference method's reference pass)."""
-    rollout_s: float = 2.0
+    rollout_s: float = 2.2
     """One rollout episode with the operator, recorded, ingested and paired."""
-    eval_episode_s: float = 0.12
+    eval_episode_s: float = 0.03
     """One batched evaluation episode (per split and noise scale)."""
-    run_overhead_s: float = 15.0
+    run_overhead_s: float = 10.0
     """Start-up, checkpoint loading and tuple assembly of one run."""
 
 
@@ -238,7 +240,8 @@ def estimate(a: AblationArgs, cost: CostModel = CostModel()) -> dict[str, float]
 
     def base(expert_episodes: int = a.expert_episodes, sft_steps: int = a.sft_steps,
              sft_k_draws: int = a.sft_k_draws) -> float:
-        return expert_episodes * cost.demo_s + sft_steps * sft_k_draws * cost.sft_step_s + \
+        step_s = cost.sft_step_s + (sft_k_draws - 1) * cost.sft_extra_draw_s
+        return expert_episodes * cost.demo_s + sft_steps * step_s + \
             n_eval * cost.eval_episode_s + cost.run_overhead_s
 
     bases = (len(a.seeds) + len(a.validation_seeds)) * base() + \

@@ -44,8 +44,8 @@ def test_every_method_gets_the_same_tuning_budget() -> None:
 
 
 def test_estimate_by_hand() -> None:
-    cost = CostModel(demo_s=1, sft_step_s=0.01, round_step_s=0.1, rollout_s=2, eval_episode_s=0.5,
-                     run_overhead_s=10)
+    cost = CostModel(demo_s=1, sft_step_s=0.01, sft_extra_draw_s=0.001, round_step_s=0.1, rollout_s=2,
+                     eval_episode_s=0.5, run_overhead_s=10)
     a = AblationArgs(seeds=(0,), validation_seeds=(100,), methods=("dagger", "rpro"), betas=(1.0,),
                      lrs=(1e-4, 1e-3), tune_rounds=1, tune_eval_episodes=10, rounds=2, expert_episodes=10,
                      sft_steps=100, rollout_episodes=5, eval_episodes=20, eval_noise_scales=(0.0, 1.0),
@@ -67,6 +67,9 @@ def test_estimate_by_hand() -> None:
     old_base = estimate(AblationArgs(**{**a.__dict__, "fixes": ("old-base",), "fix_methods": ("rpro",)}), cost)
     # its own base per reported seed: 40 demos + 4000 steps x 0.01 + 80 x 0.5 + 10
     assert old_base["bases"] == pytest.approx(122 + 40 + 4000 * 0.01 + 40 + 10)
+    # 4 draws per sample in round 0: 3 more draws x 0.001 per step, for both bases
+    k4 = estimate(AblationArgs(**{**a.__dict__, "sft_k_draws": 4}), cost)
+    assert k4["bases"] == pytest.approx(122 + 2 * 100 * 3 * 0.001)
 
 
 def test_the_defaults_fit_about_two_hours_and_estimate_only_stops(capsys: pytest.CaptureFixture[str]) -> None:
