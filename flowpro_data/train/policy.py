@@ -14,13 +14,12 @@ The losses and the trainer only talk to ``FlowLossModel``:
   t and eps each chunk uses: the chosen and the rejected chunk of a tuple share its state and its draws,
   and a model may exploit that (an adapter can simply index ``cond[rows]``, ``t[rows]``, ``eps[rows]``).
 
-lerobot's flow-matching policies can implement it without touching the losses or the trainer: SmolVLA's
-and pi0's ``forward(batch, noise=..., time=...)`` already accept the noise and the time and return the
-per-element MSE against ``noise - actions`` (their sign convention: time 1 is noise). An adapter's
-``encode`` returns the prepared batch (images, language tokens, state) with the prefix KV cache computed
-once; ``chunk_losses`` repeats it K times, calls the model's action expert with ``time = 1 - t`` and
-``noise = eps`` and means the per-element losses over the chunk's valid steps (lerobot's
-``action_is_pad`` is the complement of that mask), which is exactly l(s, a) here.
+lerobot's pi0 and pi0.5 implement it in ``train.vla.LerobotFlowAdapter``, without touching the losses or
+the trainer: its ``encode`` runs lerobot's pre-processor and the prefix (cameras + prompt) once per tuple and
+returns the prefix's key/value cache (``PrefixCache``, which indexes and concatenates like a tensor);
+``chunk_losses`` runs the action expert's suffix against it with ``time = 1 - t`` and ``noise = eps`` (their
+sign convention: time 1 is noise) and means the per-element losses over the chunk's valid steps and real
+action dimensions (lerobot's ``action_is_pad`` is the complement of that mask), which is exactly l(s, a) here.
 """
 
 from __future__ import annotations
