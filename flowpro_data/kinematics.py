@@ -175,6 +175,10 @@ class ArmModel:
     def ee_poses_and_jacobians(self, q_nj: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(p (N, 3), R (N, 3, 3), J (N, 6, n)) at configurations ``q_nj`` (N, n); J as in the module doc."""
         q = np.asarray(q_nj, dtype=np.float64)
+        if self._chain is not None and len(q) <= _CHAIN_BLOCK:  # one block: its arrays are the result
+            p_b, R_b, J_b = _chain_kinematics(self._chain, q, self.n_joints, jacobian=True)
+            assert J_b is not None
+            return p_b, R_b, J_b
         p, R, J = np.empty((len(q), 3)), np.empty((len(q), 3, 3)), np.empty((len(q), 6, self.n_joints))
         if self._chain is not None:
             for b in range(0, len(q), _CHAIN_BLOCK):
