@@ -95,8 +95,9 @@ class FixArm:
 FIX_ARMS: dict[str, FixArm] = {
     "rollout-noise0": FixArm("training rollouts from the flow's mode (noise 0) instead of sampling (noise 1): "
                              "which failures the operator sees", run={"rollout_noise_scale": 0.0}),
-    "old-base": FixArm("the round 0 before issue 10 (40 demonstrations, 4000 steps): a base that fails "
-                       "everywhere instead of locally", base={"expert_episodes": 40, "sft_steps": 4000}),
+    "base-40demos": FixArm("round 0 on 40 demonstrations instead of 100 (the loop's default before issue 10; "
+                           "with fresh draws 49 % ID at zero noise against 61 %): a weaker base",
+                           base={"expert_episodes": 40}),
 }
 """Fix arms that settings can run. Zero-noise evaluation needs no arm: every run reports both scales."""
 
@@ -157,7 +158,7 @@ class AblationArgs:
     stride: int = 2
     """Pair every stride-th state."""
     fixes: tuple[str, ...] = option(("rollout-noise0",), parse=comma_separated(str), metavar="ARM,...")
-    """Fix arms to run (FIX_ARMS: rollout-noise0, old-base; empty: none)."""
+    """Fix arms to run (FIX_ARMS: rollout-noise0, base-40demos; empty: none)."""
     fix_methods: tuple[str, ...] = option(("dagger", "rpro"), parse=comma_separated(str), metavar="M,M,...")
     """Methods the fix arms run (with their tuned settings)."""
     jobs: int = 2

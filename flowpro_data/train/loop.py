@@ -85,8 +85,10 @@ class LoopConfig:
     """Recipe (a shipped name or a .toml path)."""
     rounds: int = option(3, metavar="K", group=SIM)
     """Fine-tuning rounds after round 0."""
-    expert_episodes: int = option(40, group=SIM)
-    """Demonstrations for round 0 (SFT data)."""
+    expert_episodes: int = option(100, group=SIM)
+    """Demonstrations for round 0 (SFT data). 100 with 4000 steps and fresh draws: 61/100 in-distribution
+    successes at zero noise, 28/100 out of it (40 gave 49 and 13; bench/RESULTS.md): a base that succeeds
+    often and fails on particular states, as the paper's does."""
     rollout_episodes: int = option(20, group=SIM)
     """Policy rollouts per round, with the scripted operator intervening (the data budget per round)."""
     eval_episodes: int = option(20, group=SIM)

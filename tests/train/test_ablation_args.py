@@ -64,9 +64,9 @@ def test_estimate_by_hand() -> None:
     # one arm, one method: one more reported run, and the arm's own round-1 data on the reported seed
     assert more["fix arms"] == pytest.approx(110) and more["bases"] == est["bases"]
     assert more["round-1 data"] == pytest.approx(3 * 5 * 2)
-    old_base = estimate(AblationArgs(**{**a.__dict__, "fixes": ("old-base",), "fix_methods": ("rpro",)}), cost)
-    # its own base per reported seed: 40 demos + 4000 steps x 0.01 + 80 x 0.5 + 10
-    assert old_base["bases"] == pytest.approx(122 + 40 + 4000 * 0.01 + 40 + 10)
+    old_base = estimate(AblationArgs(**{**a.__dict__, "fixes": ("base-40demos",), "fix_methods": ("rpro",)}), cost)
+    # its own base per reported seed: 40 demos + 100 steps x 0.01 + 80 x 0.5 + 10
+    assert old_base["bases"] == pytest.approx(122 + 40 + 100 * 0.01 + 40 + 10)
     # 4 draws per sample in round 0: 3 more draws x 0.001 per step, for both bases
     k4 = estimate(AblationArgs(**{**a.__dict__, "sft_k_draws": 4}), cost)
     assert k4["bases"] == pytest.approx(122 + 2 * 100 * 3 * 0.001)
