@@ -36,7 +36,7 @@ per demonstration) by the number of units; the defaults of CostModel were measur
 (bench/RESULTS.md, "The ablation with power: sizing"). The estimate is printed at the start; after the
 first tuning run (one round of one method) the script prints it again from that run's measured time. With
 the defaults (3 seeds + 2 validation seeds, 4 methods, 9 settings each, 3 rounds, 100 evaluation episodes
-per split and scale) the estimate is about 1.9 h on 2 free cores. --estimate-only prints it and stops.
+per split and scale) the estimate is about 1.8 h on 2 free cores. --estimate-only prints it and stops.
 
     .venv/bin/python -m bench.train.ablation                   # the full run (see the estimate it prints)
     .venv/bin/python -m bench.train.ablation --estimate-only
@@ -95,9 +95,8 @@ class FixArm:
 FIX_ARMS: dict[str, FixArm] = {
     "rollout-noise0": FixArm("training rollouts from the flow's mode (noise 0) instead of sampling (noise 1): "
                              "which failures the operator sees", run={"rollout_noise_scale": 0.0}),
-    "base-40demos": FixArm("round 0 on 40 demonstrations instead of 100 (the loop's default before issue 10; "
-                           "with fresh draws 49 % ID at zero noise against 61 %): a weaker base",
-                           base={"expert_episodes": 40}),
+    "base-1draw": FixArm("round 0 with one fresh draw per sample instead of 4 (49 % ID at zero noise "
+                         "against 71 %): a weaker base", base={"sft_k_draws": 1}),
 }
 """Fix arms that settings can run. Zero-noise evaluation needs no arm: every run reports both scales."""
 
@@ -137,11 +136,11 @@ class AblationArgs:
     """Evaluation episodes per split of a tuning run (zero noise only)."""
     rounds: int = 3
     """Rounds of each reported run."""
-    expert_episodes: int = 100
+    expert_episodes: int = 40
     """Demonstrations for round 0."""
     sft_steps: int = 4000
     """Steps of round 0 (SFT)."""
-    sft_k_draws: int = 1
+    sft_k_draws: int = 4
     """(t, eps) draws per sample and step in round 0."""
     rollout_episodes: int = 80
     """Policy rollouts per round (the data budget: see the interventions in the report)."""
@@ -158,7 +157,7 @@ class AblationArgs:
     stride: int = 2
     """Pair every stride-th state."""
     fixes: tuple[str, ...] = option(("rollout-noise0",), parse=comma_separated(str), metavar="ARM,...")
-    """Fix arms to run (FIX_ARMS: rollout-noise0, base-40demos; empty: none)."""
+    """Fix arms to run (FIX_ARMS: rollout-noise0, base-1draw; empty: none)."""
     fix_methods: tuple[str, ...] = option(("dagger", "rpro"), parse=comma_separated(str), metavar="M,M,...")
     """Methods the fix arms run (with their tuned settings)."""
     jobs: int = 2

@@ -85,10 +85,8 @@ class LoopConfig:
     """Recipe (a shipped name or a .toml path)."""
     rounds: int = option(3, metavar="K", group=SIM)
     """Fine-tuning rounds after round 0."""
-    expert_episodes: int = option(100, group=SIM)
-    """Demonstrations for round 0 (SFT data). 100 with 4000 steps and fresh draws: 61/100 in-distribution
-    successes at zero noise, 28/100 out of it (40 gave 49 and 13; bench/RESULTS.md): a base that succeeds
-    often and fails on particular states, as the paper's does."""
+    expert_episodes: int = option(40, group=SIM)
+    """Demonstrations for round 0 (SFT data)."""
     rollout_episodes: int = option(20, group=SIM)
     """Policy rollouts per round, with the scripted operator intervening (the data budget per round)."""
     eval_episodes: int = option(20, group=SIM)
@@ -107,9 +105,11 @@ class LoopConfig:
     """Training steps of round 0 (SFT on the demonstrations)."""
     sft_lr: float = option(1e-3, group=SIM)
     """Learning rate of round 0 (cosine-decayed to sft_lr / 4)."""
-    sft_k_draws: int = option(1, group=SIM)
-    """(t, eps) draws per tuple and step in round 0, fresh every step as in every round: behaviour cloning
-    shares them with nothing, so one draw buys more steps for the cost."""
+    sft_k_draws: int = option(4, group=SIM)
+    """(t, eps) draws per tuple and step in round 0, fresh every step as in every round. 4 with 40
+    demonstrations and 4000 steps: 71/100 in-distribution successes at zero noise, 27/100 out of it, against
+    49 and 13 with one draw and 61 and 28 with 100 demonstrations (bench/RESULTS.md): the cheapest measured
+    base that succeeds often and fails on particular states, as the paper's does."""
     reference: Reference = option("sft", group=SIM)
     """The frozen reference of preference rounds: the SFT checkpoint, or the previous round's policy."""
     hidden: int = option(256, group=SIM)

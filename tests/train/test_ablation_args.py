@@ -48,7 +48,7 @@ def test_estimate_by_hand() -> None:
                      eval_episode_s=0.5, run_overhead_s=10)
     a = AblationArgs(seeds=(0,), validation_seeds=(100,), methods=("dagger", "rpro"), betas=(1.0,),
                      lrs=(1e-4, 1e-3), tune_rounds=1, tune_eval_episodes=10, rounds=2, expert_episodes=10,
-                     sft_steps=100, rollout_episodes=5, eval_episodes=20, eval_noise_scales=(0.0, 1.0),
+                     sft_steps=100, sft_k_draws=1, rollout_episodes=5, eval_episodes=20, eval_noise_scales=(0.0, 1.0),
                      round_steps=50, fixes=(), jobs=2)
     est = estimate(a, cost)
     # base: 10 demos + 100 steps x 0.01 + 2 splits x 2 scales x 20 episodes x 0.5 + 10 = 61, for 2 seeds
@@ -64,9 +64,10 @@ def test_estimate_by_hand() -> None:
     # one arm, one method: one more reported run, and the arm's own round-1 data on the reported seed
     assert more["fix arms"] == pytest.approx(110) and more["bases"] == est["bases"]
     assert more["round-1 data"] == pytest.approx(3 * 5 * 2)
-    old_base = estimate(AblationArgs(**{**a.__dict__, "fixes": ("base-40demos",), "fix_methods": ("rpro",)}), cost)
-    # its own base per reported seed: 40 demos + 100 steps x 0.01 + 80 x 0.5 + 10
-    assert old_base["bases"] == pytest.approx(122 + 40 + 100 * 0.01 + 40 + 10)
+    weak = estimate(AblationArgs(**{**a.__dict__, "sft_k_draws": 4, "fixes": ("base-1draw",),
+                                    "fix_methods": ("rpro",)}), cost)
+    # 2 bases at 4 draws (10 + 100 x (0.01 + 3 x 0.001) + 40 + 10) and the arm's own at 1 draw (61)
+    assert weak["bases"] == pytest.approx(2 * (10 + 100 * 0.013 + 40 + 10) + 61)
     # 4 draws per sample in round 0: 3 more draws x 0.001 per step, for both bases
     k4 = estimate(AblationArgs(**{**a.__dict__, "sft_k_draws": 4}), cost)
     assert k4["bases"] == pytest.approx(122 + 2 * 100 * 3 * 0.001)
