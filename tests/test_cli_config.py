@@ -160,5 +160,5 @@ def test_train_cli_nests_the_training_config(tmp_path: Path) -> None:
     assert cfg.train_config(1) == TrainConfig(method="dpo", steps=7, batch_size=64, lr=1e-4, seed=2001,
                                               weights=cfg.train.weights)
     sft = cfg.train_config(0)
-    assert (sft.method, sft.steps, sft.lr, sft.final_lr, sft.k_draws, sft.seed) == ("sft", 4000, 1e-3, 2.5e-4, 1,
+    assert (sft.method, sft.steps, sft.lr, sft.final_lr, sft.k_draws, sft.seed) == ("sft", 4000, 1e-3, 2.5e-4, 4,
                                                                                       2000)
