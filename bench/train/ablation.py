@@ -127,7 +127,7 @@ class AblationArgs:
                                       metavar="M,M,...")
     """Methods to compare (objective.METHOD_TABLE); the shared round-0 SFT base is always reported."""
     betas: tuple[float, ...] = _floats((1.0, 30.0, 1000.0))
-    """beta grid of the preference methods, in our (mean over H x A) units: paper's beta = ours / (H x A)."""
+    """beta grid of the preference methods, in our (mean over H x A) units: a paper (sum) beta b is our b x H x A."""
     lrs: tuple[float, ...] = _floats((1e-4, 3e-4, 1e-3))
     """Learning-rate grid; methods without a beta get len(betas) x len(lrs) learning rates over its range."""
     tune_rounds: int = 1

@@ -28,7 +28,7 @@ listed (--overwrite starts it afresh, replacing only the run's own files).
 
 Methods (--method): {", ".join(METHODS)}. beta decides a lot: sweep it per method
 (bench/train/ablation.py does). Our flow-matching loss is a mean over the chunk's H x A entries where the
-paper's norm is a sum, so our beta is the paper's divided by H x A (multiply a published beta by H x A).
+paper's norm is a sum, so a beta b here acts as the paper's b / (H x A): multiply a published beta by H x A.
 
 Offline mode runs unchanged data-parallel under `accelerate launch --multi_gpu --num_processes N -m
 flowpro_data.train.cli ...` (on a CPU-only machine too: the processes join with gloo) or torchrun.

@@ -7,7 +7,7 @@ arXiv 2311.12908). Every function takes (B,) tensors and returns a scalar mean u
 
 beta's units: our l(s, a) is a *mean* over the chunk's valid H x A entries where the paper's ||.||^2 is a
 *sum* over them, so l_paper = H x A x l_ours and r = (beta / 2)(l_ref - l) makes a beta b here act as the
-paper's b / (H x A): our beta is the paper's divided by H x A (360 for the simulator's 30 x 12 chunks). To
+paper's b / (H x A) (H x A = 360 for the simulator's 30 x 12 chunks). To
 use a beta from the paper (or from Diffusion-DPO's sum-normalised formula), multiply it by H x A.
 """
 
@@ -39,7 +39,7 @@ def flow_matching_loss(v_pred: Tensor, a: Tensor, eps: Tensor, valid: Tensor | N
 def implicit_reward(l_ref: Tensor, l_theta: Tensor, beta: float) -> Tensor:
     """r_theta(s, a) = (beta / 2) * (l_ref(s, a) - l_theta(s, a)): zero when the policy equals the reference.
 
-    With l a mean over H x A entries, this beta is the paper's divided by H x A (module docstring)."""
+    With l a mean over H x A entries, a beta b here acts as the paper's b / (H x A) (module docstring)."""
     return 0.5 * beta * (l_ref - l_theta)
 
 

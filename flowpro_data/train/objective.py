@@ -42,8 +42,8 @@ class LossWeights:
     beta: float | None = None
     """Implicit-reward scale: r = (beta / 2) * (l_reference - l_policy) (default: the method's, 10). Not
     published and decides a lot: sweep it (bench/train/ablation.py does). Our flow-matching loss is a mean
-    over the chunk's H x A entries where the paper's norm (arXiv 2606.05468) is a sum, so this beta is the
-    paper's divided by H x A: multiply a published beta by H x A (360 for 30 x 12 chunks)."""
+    over the chunk's H x A entries where the paper's norm (arXiv 2606.05468) is a sum, so a beta b here acts
+    as the paper's b / (H x A): multiply a published beta by H x A (360 for 30 x 12 chunks)."""
     lambda_pro: float = 1.0
     """Weight of the PRO term (rpro)."""
     lambda_sft: float = 1.0
