@@ -36,7 +36,7 @@ per demonstration) by the number of units; the defaults of CostModel were measur
 (bench/RESULTS.md, "The ablation with power: sizing"). The estimate is printed at the start; after the
 first tuning run (one round of one method) the script prints it again from that run's measured time. With
 the defaults (3 seeds + 2 validation seeds, 4 methods, 9 settings each, 3 rounds, 100 evaluation episodes
-per split and scale) the estimate is about 1.9 h on 2 free cores. --estimate-only prints it and stops.
+per split and scale) the estimate is about 1.8 h on 2 free cores. --estimate-only prints it and stops.
 
     .venv/bin/python -m bench.train.ablation                   # the full run (see the estimate it prints)
     .venv/bin/python -m bench.train.ablation --estimate-only
@@ -95,8 +95,8 @@ class FixArm:
 FIX_ARMS: dict[str, FixArm] = {
     "rollout-noise0": FixArm("training rollouts from the flow's mode (noise 0) instead of sampling (noise 1): "
                              "which failures the operator sees", run={"rollout_noise_scale": 0.0}),
-    "old-base": FixArm("the round 0 before issue 10 (40 demonstrations, 4000 steps): a base that fails "
-                       "everywhere instead of locally", base={"expert_episodes": 40, "sft_steps": 4000}),
+    "base-1draw": FixArm("round 0 with one fresh draw per sample instead of 4 (49 % ID at zero noise "
+                         "against 71 %): a weaker base", base={"sft_k_draws": 1}),
 }
 """Fix arms that settings can run. Zero-noise evaluation needs no arm: every run reports both scales."""
 
@@ -127,7 +127,7 @@ class AblationArgs:
                                       metavar="M,M,...")
     """Methods to compare (objective.METHOD_TABLE); the shared round-0 SFT base is always reported."""
     betas: tuple[float, ...] = _floats((1.0, 30.0, 1000.0))
-    """beta grid of the preference methods, in our (mean over H x A) units: paper's beta = ours / (H x A)."""
+    """beta grid of the preference methods, in our (mean over H x A) units: a paper (sum) beta b is our b x H x A."""
     lrs: tuple[float, ...] = _floats((1e-4, 3e-4, 1e-3))
     """Learning-rate grid; methods without a beta get len(betas) x len(lrs) learning rates over its range."""
     tune_rounds: int = 1
@@ -136,11 +136,11 @@ class AblationArgs:
     """Evaluation episodes per split of a tuning run (zero noise only)."""
     rounds: int = 3
     """Rounds of each reported run."""
-    expert_episodes: int = 100
+    expert_episodes: int = 40
     """Demonstrations for round 0."""
     sft_steps: int = 4000
     """Steps of round 0 (SFT)."""
-    sft_k_draws: int = 1
+    sft_k_draws: int = 4
     """(t, eps) draws per sample and step in round 0."""
     rollout_episodes: int = 80
     """Policy rollouts per round (the data budget: see the interventions in the report)."""
@@ -157,7 +157,7 @@ class AblationArgs:
     stride: int = 2
     """Pair every stride-th state."""
     fixes: tuple[str, ...] = option(("rollout-noise0",), parse=comma_separated(str), metavar="ARM,...")
-    """Fix arms to run (FIX_ARMS: rollout-noise0, old-base; empty: none)."""
+    """Fix arms to run (FIX_ARMS: rollout-noise0, base-1draw; empty: none)."""
     fix_methods: tuple[str, ...] = option(("dagger", "rpro"), parse=comma_separated(str), metavar="M,M,...")
     """Methods the fix arms run (with their tuned settings)."""
     jobs: int = 2

@@ -105,9 +105,11 @@ class LoopConfig:
     """Training steps of round 0 (SFT on the demonstrations)."""
     sft_lr: float = option(1e-3, group=SIM)
     """Learning rate of round 0 (cosine-decayed to sft_lr / 4)."""
-    sft_k_draws: int = option(1, group=SIM)
-    """(t, eps) draws per tuple and step in round 0, fresh every step as in every round: behaviour cloning
-    shares them with nothing, so one draw buys more steps for the cost."""
+    sft_k_draws: int = option(4, group=SIM)
+    """(t, eps) draws per tuple and step in round 0, fresh every step as in every round. 4 with 40
+    demonstrations and 4000 steps: 71/100 in-distribution successes at zero noise, 27/100 out of it, against
+    49 and 13 with one draw and 61 and 28 with 100 demonstrations (bench/RESULTS.md): the cheapest measured
+    base that succeeds often and fails on particular states, as the paper's does."""
     reference: Reference = option("sft", group=SIM)
     """The frozen reference of preference rounds: the SFT checkpoint, or the previous round's policy."""
     hidden: int = option(256, group=SIM)
