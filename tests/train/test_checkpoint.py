@@ -84,14 +84,15 @@ def test_edited_config_is_explained(tmp_path: Path, edit, message: str) -> None:
 
 def test_an_edited_size_allocates_nothing(tmp_path: Path) -> None:
     """hidden=12000 would be a 1.7 GB model: the check against the file's header comes first (peak RSS of a
-    fresh process that tries to load it)."""
+    fresh process that tries to load it: its own VmHWM, since getrusage's ru_maxrss of a child also keeps the
+    high-water mark of the parent it was spawned from, which is pytest itself)."""
     ckpt = small_checkpoint(tmp_path / "c")
     config = ckpt / "config.json"
     config.write_text(config.read_text().replace('"hidden": 16', '"hidden": 12000'))
-    script = ("import resource, sys\nfrom pathlib import Path\nfrom flowpro_data.errors import CheckpointError\n"
+    script = ("import sys\nfrom pathlib import Path\nfrom flowpro_data.errors import CheckpointError\n"
               "from flowpro_data.train.checkpoint import load_checkpoint\n"
               "try:\n    load_checkpoint(Path(sys.argv[1]))\nexcept CheckpointError:\n    pass\n"
-              "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+              "print(next(line.split()[1] for line in open('/proc/self/status') if line.startswith('VmHWM:')))")
     res = subprocess.run([sys.executable, "-c", script, str(ckpt)], capture_output=True, text=True, timeout=300,
                          env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert res.returncode == 0, res.stderr[-2000:]
