@@ -49,7 +49,7 @@ from flowpro_data.train.objective import (
     methods_help,
     reference_losses,
 )
-from flowpro_data.train.policy import FlowPolicy
+from flowpro_data.train.policy import FlowLossModel, FlowPolicy
 
 
 @dataclass(frozen=True)
@@ -172,6 +172,51 @@ def _snapshot(policy: FlowPolicy) -> dict[str, Tensor]:
     return {k: v.detach().clone() for k, v in policy.state_dict().items()}
 
 
+@dataclass(frozen=True)
+class StepDone:
+    """What one optimisation step did: its loss, gradient norm, and the metrics row (None: it diverged and
+    the optimiser did not step, so the weights are those before it)."""
+
+    loss: float
+    grad_norm: float
+    record: dict[str, float | int | str] | None
+
+
+def optimisation_step(model: FlowLossModel, reference: FlowLossModel | None, batch: TupleBatch, cfg: TrainConfig,
+                      opt: torch.optim.Optimizer, params: Sequence[Tensor], dist: Dist, round_k: int,
+                      step: int) -> StepDone:
+    """One step of ``cfg.method`` on ``batch``, shared by the compact head's round and the VLA round so the two
+    cannot drift apart: the reference's losses on the batch's own draw (no grad), the learning rate of the
+    schedule, the loss, backward, gradient averaging across processes, clipping, and the optimiser step
+    when the loss and the gradient are finite. The metrics row carries the implicit rewards, their margin
+    and the preference accuracy over the preference tuples, as TRL's DPO trainer logs them
+    (rewards/margins, rewards/accuracies); identical tuples have a margin of exactly zero."""
+    if reference is not None and method_spec(cfg.method).needs_reference:
+        ref_w, ref_l = reference_losses(reference, batch, method_spec(cfg.method).uses_rejected)
+        batch = dataclasses.replace(batch, ref_w=ref_w, ref_l=ref_l)
+    lr = lr_at(step, cfg)
+    for group in opt.param_groups:
+        group["lr"] = lr
+    out = method_loss(model, batch, cfg.method, cfg.weights)
+    opt.zero_grad(set_to_none=True)
+    out.loss.backward()
+    dist.average_gradients(params)
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+    loss = float(out.loss.detach())
+    if not (math.isfinite(loss) and torch.isfinite(grad_norm)):
+        return StepDone(loss, float(grad_norm), None)
+    opt.step()
+    record: dict[str, float | int | str] = {"round": round_k, "step": step, "method": cfg.method, "loss": loss,
+                                            "l_w": float(out.l_w.detach().mean()), "lr": lr,
+                                            "grad_norm": float(grad_norm)}
+    pref = ~batch.identical
+    if out.r_w is not None and out.r_l is not None and bool(pref.any()):
+        r_w, r_l = out.r_w.detach()[pref], out.r_l.detach()[pref]
+        record |= {"r_w": float(r_w.mean()), "r_l": float(r_l.mean()), "reward_margin": float((r_w - r_l).mean()),
+                   "preference_accuracy": float((r_w > r_l).float().mean())}
+    return StepDone(loss, float(grad_norm), record)
+
+
 def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mapping[str, TupleSet], round_k: int,
                 cfg: TrainConfig, schedule: MixSchedule | None = None, metrics_path: Path | None = None,
                 state_dir: Path | None = None, save_every: int = 250, dist: Dist | None = None) -> RoundResult:
@@ -202,7 +247,8 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
     chosen_valid, rejected_valid = data.valid_lengths()
     sampler = BatchMixSampler({b: len(buffers[b]) for b in order}, cfg.batch_size, max(round_k, 1), cfg.steps,
                               schedule=schedule, seed=cfg.seed)
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    params = list(policy.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     result = RoundResult([], [], [])
     first_step = 0
     if state_dir is not None:
@@ -239,37 +285,19 @@ def train_round(policy: FlowPolicy, reference: FlowPolicy | None, buffers: Mappi
             batch = TupleBatch(data.state[ix], chosen_n[ix], rejected_n[ix], data.identical[ix], t[mine], eps[mine],
                                zero, zero, None if data.images is None else data.images[ix],
                                chosen_valid[ix], rejected_valid[ix])
-            if reference is not None and spec.needs_reference:
-                ref_w, ref_l = reference_losses(reference, batch, spec.uses_rejected)
-                batch = dataclasses.replace(batch, ref_w=ref_w, ref_l=ref_l)
-            for group in opt.param_groups:
-                group["lr"] = lr_at(step, cfg)
-            out = method_loss(policy, batch, cfg.method, cfg.weights)
-            opt.zero_grad(set_to_none=True)
-            out.loss.backward()
-            dist.average_gradients(policy.parameters())
-            grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
-            loss = float(out.loss.detach())
-            if not (math.isfinite(loss) and torch.isfinite(grad_norm)):
+            done = optimisation_step(policy, reference, batch, cfg, opt, params, dist, round_k, step)
+            if done.record is None:
                 policy.load_state_dict(good)
                 raise TrainingDivergedError(f"round {round_k}, {cfg.method}: the loss or gradient became "
-                                            f"{loss} / {float(grad_norm)} at step {step}; the policy keeps the "
+                                            f"{done.loss} / {done.grad_norm} at step {step}; the policy keeps the "
                                             f"weights of step {max(step - step % 50, 0)} (the last good ones)")
-            opt.step()
+            record = done.record
             if step % 50 == 0:
                 good = _snapshot(policy)
-            result.losses.append(loss)
-            pref = ~batch.identical
-            record = {"round": round_k, "step": step, "method": cfg.method, "loss": loss,
-                      "l_w": float(out.l_w.detach().mean()), "lr": lr_at(step, cfg), "grad_norm": float(grad_norm)}
-            if out.r_w is not None and out.r_l is not None and bool(pref.any()):
-                r_w, r_l = out.r_w.detach()[pref], out.r_l.detach()[pref]
-                result.r_w.append(float(r_w.mean()))
-                result.r_l.append(float(r_l.mean()))
-                # TRL's DPO trainer logs these as rewards/margins and rewards/accuracies (over the
-                # preference tuples: identical tuples have a margin of exactly zero)
-                record |= {"r_w": result.r_w[-1], "r_l": result.r_l[-1], "reward_margin": float((r_w - r_l).mean()),
-                           "preference_accuracy": float((r_w > r_l).float().mean())}
+            result.losses.append(done.loss)
+            if "r_w" in record:
+                result.r_w.append(float(record["r_w"]))
+                result.r_l.append(float(record["r_l"]))
             if metrics is not None:
                 metrics.write(json.dumps(record) + "\n")
             if save_every and (step + 1) % save_every == 0 and step + 1 < cfg.steps:

@@ -32,9 +32,7 @@ processor files, so lerobot's own tools load it (``--policy.path=OUT/checkpoint`
 from __future__ import annotations
 
 import copy
-import dataclasses
 import json
-import math
 import os
 import time
 from collections.abc import Callable
@@ -53,8 +51,8 @@ from flowpro_data.keys import OBS_IMAGES_PREFIX
 from flowpro_data.train.data import read_policy_frames, round_buffers
 from flowpro_data.train.distributed import Dist
 from flowpro_data.train.mixing import BUFFERS, BatchMixSampler
-from flowpro_data.train.objective import TupleBatch, method_loss, method_spec, reference_losses
-from flowpro_data.train.trainer import concat_tuples, lr_at, step_draws
+from flowpro_data.train.objective import TupleBatch, method_spec
+from flowpro_data.train.trainer import concat_tuples, optimisation_step, step_draws
 from flowpro_data.train.vision import tuple_images
 from flowpro_data.train.vla import LerobotFlowAdapter, VlaRawObservation
 
@@ -185,29 +183,11 @@ def vla_offline_round(cfg: LoopConfig, dist: Dist | None = None, echo: Callable[
             batch = TupleBatch(data.state[ix], on(chosen_n), on(rejected_n), on(data.identical), t[mine].to(device),
                                eps[mine].to(device), zero, zero, data.images[ix],  # type: ignore[index]
                                chosen_valid[ix], rejected_valid[ix])
-            if ref is not None:
-                ref_w, ref_l = reference_losses(ref, batch, spec.uses_rejected)
-                batch = dataclasses.replace(batch, ref_w=ref_w, ref_l=ref_l)
-            for group in opt.param_groups:
-                group["lr"] = lr_at(step, tcfg)
-            out = method_loss(adapter, batch, tcfg.method, tcfg.weights)
-            opt.zero_grad(set_to_none=True)
-            out.loss.backward()
-            dist.average_gradients(params)
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, tcfg.grad_clip)
-            loss = float(out.loss.detach())
-            if not (math.isfinite(loss) and torch.isfinite(grad_norm)):
-                raise TrainingDivergedError(f"round {round_k}, {tcfg.method}: the loss or gradient became {loss} / "
-                                            f"{float(grad_norm)} at step {step}; nothing was saved")
-            opt.step()
-            record = {"round": round_k, "step": step, "method": tcfg.method, "policy": cfg.policy, "loss": loss,
-                      "l_w": float(out.l_w.detach().mean()), "lr": lr_at(step, tcfg), "grad_norm": float(grad_norm)}
-            pref = ~batch.identical
-            if out.r_w is not None and out.r_l is not None and bool(pref.any()):
-                r_w, r_l = out.r_w.detach()[pref], out.r_l.detach()[pref]
-                record |= {"r_w": float(r_w.mean()), "r_l": float(r_l.mean()),
-                           "reward_margin": float((r_w - r_l).mean()),
-                           "preference_accuracy": float((r_w > r_l).float().mean())}
+            done = optimisation_step(adapter, ref, batch, tcfg, opt, params, dist, round_k, step)
+            if done.record is None:
+                raise TrainingDivergedError(f"round {round_k}, {tcfg.method}: the loss or gradient became "
+                                            f"{done.loss} / {done.grad_norm} at step {step}; nothing was saved")
+            record = {**done.record, "policy": cfg.policy}
             if metrics is not None:
                 metrics.write(json.dumps(record) + "\n")
     finally:
