@@ -1,12 +1,24 @@
-"""Run a command in a child process and report wall time and peak resident memory (process tree)."""
+"""What every benchmark shares: the header of its results file, and running a command in a child process
+to report wall time and peak resident memory (process tree)."""
 
 from __future__ import annotations
 
+import platform
 import subprocess
+import sys
 import time
 from dataclasses import dataclass
 
 import psutil
+
+
+def results_header(module: str) -> dict[str, str]:
+    """The command that ran ``module`` (with this process's arguments), the machine and the date: the first
+    keys of every bench/*/results*.json, so a figure can be traced to the run that made it."""
+    machine = (f"{platform.processor() or platform.machine()}, {psutil.cpu_count()} cores, "
+               f"{psutil.virtual_memory().total / 2**30:.0f} GiB")
+    return {"command": " ".join([f"python -m {module}", *sys.argv[1:]]), "machine": machine,
+            "date": time.strftime("%Y-%m-%d")}
 
 
 @dataclass(frozen=True)

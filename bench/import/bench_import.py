@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import statistics
 import sys
@@ -30,9 +29,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import psutil
 
-from ..measure import run_measured
+from ..measure import results_header, run_measured
 from . import synthetic
 
 
@@ -117,10 +115,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("bench/import/results.json"))
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
-    res: dict[str, Any] = {
-        "command": " ".join(["python -m bench.import.bench_import", *sys.argv[1:]]), "date": time.strftime("%Y-%m-%d"),
-        "machine": f"{platform.processor() or platform.machine()}, {psutil.cpu_count()} cores, "
-                   f"{psutil.virtual_memory().total / 2**30:.0f} GiB"}
+    res: dict[str, Any] = dict(results_header("bench.import.bench_import"))
     src, res["source"] = source_dataset(args.work, args.minutes)
     print("source", res["source"], flush=True)
     out = args.work / "imported"

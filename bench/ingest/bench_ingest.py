@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import shutil
 import statistics
@@ -29,13 +28,11 @@ import sys
 import time
 from pathlib import Path
 
-import psutil
-
 from flowpro_data.dataset import read_info
 from flowpro_data.recipe import VideoSettings, inferred_recipe
 from flowpro_data.sim.session import SimConfig, record_session
 
-from ..measure import run_measured
+from ..measure import results_header, run_measured
 from .baselines import encode_only, prepare_encode_only
 from .textured import write_textured_log
 
@@ -110,9 +107,7 @@ def main() -> int:
     args = ap.parse_args()
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
-    res: dict = {"command": " ".join(["python -m bench.ingest.bench_ingest", *sys.argv[1:]]),
-                 "machine": f"{platform.processor() or platform.machine()}, {psutil.cpu_count()} cores, "
-                            f"{psutil.virtual_memory().total / 2**30:.0f} GiB", "date": time.strftime("%Y-%m-%d")}
+    res: dict = dict(results_header("bench.ingest.bench_ingest"))
     short = work / "short.mcap"
     res["short_log"] = make_log(short, args.seconds, seed=11) | {"mb": round(short.stat().st_size / 1e6)}
     textured = {}

@@ -20,17 +20,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import sys
-import time
 from fractions import Fraction
 from pathlib import Path
 
 import av
 import cv2
 import numpy as np
-import psutil
 from mcap.reader import make_reader
 from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic
@@ -40,7 +37,7 @@ from flowpro_data import profile
 from flowpro_data.ingest.compressed_video import PacketDecoder
 from flowpro_data.sim.session import SimConfig, record_session
 
-from ..measure import run_measured
+from ..measure import results_header, run_measured
 
 VIDEO_TYPE = "foxglove_msgs/msg/CompressedVideo"
 VIDEO_MSGDEF = ("builtin_interfaces/Time timestamp\nstring frame_id\nuint8[] data\nstring format\n" + "=" * 80
@@ -158,9 +155,7 @@ def main() -> int:
     args = ap.parse_args()
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
-    res: dict = {"command": " ".join(["python -m bench.ingest.bench_remux", *sys.argv[1:]]),
-                 "machine": f"{platform.processor() or platform.machine()}, {psutil.cpu_count()} cores, "
-                            f"{psutil.virtual_memory().total / 2**30:.0f} GiB", "date": time.strftime("%Y-%m-%d")}
+    res: dict = dict(results_header("bench.ingest.bench_remux"))
     jpeg_log, video_log = work / "expert.mcap", work / "expert_video.mcap"
     if not jpeg_log.exists():
         record_session(jpeg_log, SimConfig(seed=5, mode="expert", episodes=max(1, round(args.seconds / EPISODE_S)),
