@@ -2,12 +2,15 @@
 
 Usage (from the repository root, with the package installed):
     .venv/bin/python -m bench.pairs.replay DATASET --round K [--frames H] [--max-states 60] [--seed 0]
-        [--time-limit-s 15] [--ignore-valid] [--json out.json]
+        [--time-limit-s 15] [--ignore-valid] [--expert-timing proportional|nominal] [--json out.json]
 
 For each preference tuple (or a random sample of ``--max-states``), the simulator is reset to its state
 M, the chosen or the rejected chunk plays open-loop for ``--frames`` frames (default the whole chunk; as
 ChunkPolicy plays a chunk; both for as long, never past the shorter valid length unless
-``--ignore-valid``), then the scripted expert finishes the task. The sample is drawn over the dataset's
+``--ignore-valid``), then the scripted expert finishes the task. The expert's waypoints take the share of
+their nominal time that is left of their travel (``--expert-timing proportional``, the default), so a chunk
+that made progress within a stage finishes sooner; ``nominal`` is the agents' own fixed stage durations,
+which give a chunk no credit until it completes a stage (most tuples then tie). The sample is drawn over the dataset's
 frames, so two tables of the same dataset (before and after a change) are replayed on the same states
 wherever both have a tuple. It prints how often chosen beats, ties (within 0.1 s) or loses to rejected,
 and the median completion times, over the genuine states (the task not yet solved or decided at M).
@@ -26,7 +29,10 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from flowpro_data.dataset import pairs_path
+from flowpro_data.sim import motion
 from flowpro_data.sim.replay import TIE_S, StateReplay, replay_pairs
+
+EXPERT_TIMINGS: dict[str, motion.Timing] = {"proportional": motion.PROPORTIONAL, "nominal": motion.NOMINAL}
 
 
 def summarize(replays: list[StateReplay]) -> dict[str, object]:
@@ -62,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--time-limit-s", type=float, default=15.0)
     ap.add_argument("--ignore-valid", action="store_true", help="play the padding past a chunk's valid length too")
+    ap.add_argument("--expert-timing", choices=sorted(EXPERT_TIMINGS), default="proportional",
+                    help="how the expert that takes over is timed (motion.Timing)")
     ap.add_argument("--json", type=Path, default=None, help="write the summary and every state's times here")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -69,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     frames = args.frames or int(pq.read_schema(path).metadata[b"flowpro.horizon"])
     replays = list(replay_pairs(args.dataset, path, n_frames=frames,
                                 max_states=args.max_states, seed=args.seed, time_limit_s=args.time_limit_s,
-                                use_valid=not args.ignore_valid))
+                                use_valid=not args.ignore_valid, expert_timing=EXPERT_TIMINGS[args.expert_timing]))
     summary = summarize(replays)
     summary["seconds"] = time.perf_counter() - t0
     print(json.dumps(summary, indent=1))

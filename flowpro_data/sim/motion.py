@@ -94,6 +94,50 @@ def move_duration_s(p_from: FloatArray, p_to: FloatArray, speed_scale: float = 1
     return max(MIN_MOVE_S, d / CRUISE_SPEED_M_S) / speed_scale
 
 
+MIN_STEP_S: Final = 0.02
+"""The shortest waypoint of proportional timing: one control step (50 Hz)."""
+
+
+@dataclass(frozen=True)
+class Timing:
+    """How long a plan's waypoints take.
+
+    ``nominal`` (the default) is the scripted agents' pace: each fine move (rise, descend, lift, lower,
+    retreat) and each gripper action has a fixed duration, each gross move at least ``MIN_MOVE_S``, and a
+    grasp always starts from the hover pose. The base policy, the operator and the demonstrations use it.
+    Its completion time is quantised by stage: a chunk that brought the arm halfway down to the cube
+    leaves the expert as long a plan as one that did not move.
+
+    ``proportional`` gives every move the share of its nominal duration that is left of its nominal travel
+    (distance to go over the nominal distance; gross moves distance / cruise speed), never under one
+    control step, and descends straight from where the arm is when it is already above the aim (the cube,
+    the bin) below the approach height. Gripper actions keep their nominal durations (a plan always opens
+    or closes fully). A plan from a state nearer the goal is then shorter in proportion, so the time to
+    finish resolves progress within a stage: the chunk-quality replay audit (``sim.replay``) uses it for its expert.
+    """
+
+    proportional: bool = False
+
+    def fine_s(self, nominal_s: float, p_from: FloatArray, p_to: FloatArray, nominal_m: float,
+               speed_scale: float) -> float:
+        """A fine move's duration (s): ``nominal_s``, or its share ``distance / nominal_m`` of it."""
+        if not self.proportional:
+            return nominal_s / speed_scale
+        d = float(np.linalg.norm(np.asarray(p_to, dtype=np.float64) - np.asarray(p_from, dtype=np.float64)))
+        return max(MIN_STEP_S, nominal_s * min(1.0, d / nominal_m)) / speed_scale
+
+    def gross_s(self, p_from: FloatArray, p_to: FloatArray, speed_scale: float) -> float:
+        """A gross move's duration (s): :func:`move_duration_s`, or distance / cruise speed."""
+        if not self.proportional:
+            return move_duration_s(p_from, p_to, speed_scale)
+        d = float(np.linalg.norm(np.asarray(p_to) - np.asarray(p_from)))
+        return max(MIN_STEP_S, d / CRUISE_SPEED_M_S) / speed_scale
+
+
+NOMINAL: Final = Timing()
+PROPORTIONAL: Final = Timing(proportional=True)
+
+
 def natural_yaw(base_xy: FloatArray, p_xy: FloatArray) -> float:
     """The downward gripper's yaw with the wrist unrolled at a table point: its azimuth from the base."""
     d = np.asarray(p_xy[:2]) - np.asarray(base_xy[:2])
@@ -108,43 +152,59 @@ def grasp_yaw(base_xy: FloatArray, cube_xy: FloatArray, cube_yaw_rad: float) -> 
 
 
 def plan_grasp(p_ee: FloatArray, yaw_ee: float, grip: float, base_xy: FloatArray, cube_xyz: FloatArray,
-               cube_yaw_rad: float, aim_offset_xy_m: FloatArray, speed_scale: float = 1.0) -> EeTrajectory:
+               cube_yaw_rad: float, aim_offset_xy_m: FloatArray, speed_scale: float = 1.0,
+               timing: Timing = NOMINAL) -> EeTrajectory:
     """Rise if low, hover above the (aimed) cube, descend, close, lift."""
     aim = np.asarray(cube_xyz[:2], dtype=np.float64) + np.asarray(aim_offset_xy_m, dtype=np.float64)
     yaw = grasp_yaw(base_xy, cube_xyz[:2], cube_yaw_rad)
     wps: list[Waypoint] = []
     p = np.asarray(p_ee, dtype=np.float64)
-    if p[2] < HOVER_Z_M - 0.01 and float(np.hypot(*(p[:2] - aim))) > 0.01:
-        up = np.array([p[0], p[1], HOVER_Z_M])
-        wps.append(Waypoint(up, yaw_ee, GRIP_OPEN, 0.45 / speed_scale, "rise"))
-        p = up
     hover = np.array([aim[0], aim[1], HOVER_Z_M])
-    wps.append(Waypoint(hover, yaw, GRIP_OPEN, move_duration_s(p, hover, speed_scale), "approach"))
     low = np.array([aim[0], aim[1], GRASP_Z_M])
-    wps.append(Waypoint(low, yaw, GRIP_OPEN, 0.7 / speed_scale, "descend"))
+    above_aim = float(np.hypot(*(p[:2] - aim))) <= 0.01
+    descend_m = HOVER_Z_M - GRASP_Z_M
+    if timing.proportional and above_aim and p[2] < HOVER_Z_M:
+        start = p  # already over the aim and lower than hover: straight down from here
+    else:
+        if p[2] < HOVER_Z_M - 0.01 and not above_aim:
+            up = np.array([p[0], p[1], HOVER_Z_M])
+            wps.append(Waypoint(up, yaw_ee, GRIP_OPEN, timing.fine_s(0.45, p, up, descend_m, speed_scale), "rise"))
+            p = up
+        wps.append(Waypoint(hover, yaw, GRIP_OPEN, timing.gross_s(p, hover, speed_scale), "approach"))
+        start = hover
+    wps.append(Waypoint(low, yaw, GRIP_OPEN, timing.fine_s(0.7, start, low, descend_m, speed_scale), "descend"))
     wps.append(Waypoint(low, yaw, GRIP_CLOSED, 0.45 / speed_scale, "close"))
-    wps.append(Waypoint(np.array([aim[0], aim[1], LIFT_Z_M]), yaw, GRIP_CLOSED, 0.6 / speed_scale, "lift"))
+    lift = np.array([aim[0], aim[1], LIFT_Z_M])
+    wps.append(Waypoint(lift, yaw, GRIP_CLOSED, timing.fine_s(0.6, low, lift, LIFT_Z_M - GRASP_Z_M, speed_scale),
+                        "lift"))
     return EeTrajectory(p_ee, yaw_ee, grip, wps)
 
 
 def plan_place(p_ee: FloatArray, yaw_ee: float, base_xy: FloatArray, aim_offset_xy_m: FloatArray,
-               speed_scale: float = 1.0) -> EeTrajectory:
+               speed_scale: float = 1.0, timing: Timing = NOMINAL) -> EeTrajectory:
     """Lift, carry over the (aimed) bin centre, lower, open, retreat upward."""
     target = np.asarray(scene.BIN_CENTER_XY_M, dtype=np.float64) + np.asarray(aim_offset_xy_m, dtype=np.float64)
     yaw = yaw_ee + wrap_angle(natural_yaw(base_xy, target) - natural_yaw(base_xy, p_ee[:2]))
     p = np.asarray(p_ee, dtype=np.float64)
     wps: list[Waypoint] = []
-    if p[2] < LIFT_Z_M - 0.01:
-        up = np.array([p[0], p[1], LIFT_Z_M])
-        wps.append(Waypoint(up, yaw_ee, GRIP_CLOSED, 0.45 / speed_scale, "lift"))
-        p = up
     over = np.array([target[0], target[1], CARRY_Z_M])
-    wps.append(Waypoint(over, yaw, GRIP_CLOSED, move_duration_s(p, over, speed_scale), "carry"))
     low = np.array([target[0], target[1], RELEASE_Z_M])
-    wps.append(Waypoint(low, yaw, GRIP_CLOSED, 0.4 / speed_scale, "lower"))
+    if timing.proportional and float(np.hypot(*(p[:2] - target))) <= 0.01 and p[2] < CARRY_Z_M:
+        start = p  # already over the bin and lower than the carry height: straight down from here
+    else:
+        if p[2] < LIFT_Z_M - 0.01:
+            up = np.array([p[0], p[1], LIFT_Z_M])
+            wps.append(Waypoint(up, yaw_ee, GRIP_CLOSED,
+                                timing.fine_s(0.45, p, up, LIFT_Z_M - GRASP_Z_M, speed_scale), "lift"))
+            p = up
+        wps.append(Waypoint(over, yaw, GRIP_CLOSED, timing.gross_s(p, over, speed_scale), "carry"))
+        start = over
+    wps.append(Waypoint(low, yaw, GRIP_CLOSED,
+                        timing.fine_s(0.4, start, low, CARRY_Z_M - RELEASE_Z_M, speed_scale), "lower"))
     wps.append(Waypoint(low, yaw, GRIP_OPEN, 0.4 / speed_scale, "open"))
-    wps.append(Waypoint(np.array([target[0], target[1], RETREAT_Z_M]), yaw, GRIP_OPEN, 0.5 / speed_scale,
-                        "retreat"))
+    retreat = np.array([target[0], target[1], RETREAT_Z_M])
+    wps.append(Waypoint(retreat, yaw, GRIP_OPEN,
+                        timing.fine_s(0.5, low, retreat, RETREAT_Z_M - RELEASE_Z_M, speed_scale), "retreat"))
     return EeTrajectory(p_ee, yaw_ee, GRIP_CLOSED, wps)
 
 

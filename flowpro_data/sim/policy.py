@@ -97,13 +97,16 @@ class ScriptedAgent:
         speed_scale: 1 = the base policy's pace; < 1 slower.
         noise: hand tremor added to the EE targets, with per-stage standard deviations
             ``noise_sigma_m = (gross moves, fine moves)``.
+        timing: how long the plans' waypoints take (motion.Timing; the replay audit's expert uses
+            ``motion.PROPORTIONAL``).
     """
 
     def __init__(self, sim: BimanualSim, *, grasp_offset: OffsetFn = _no_offset,
                  place_offset: OffsetFn = _no_offset, speed_scale: float = 1.0,
                  noise: motion.SmoothNoise | None = None,
-                 noise_sigma_m: tuple[float, float] = (0.0, 0.0)) -> None:
+                 noise_sigma_m: tuple[float, float] = (0.0, 0.0), timing: motion.Timing = motion.NOMINAL) -> None:
         self.sim = sim
+        self.timing = timing
         self.grasp_offset = grasp_offset
         self.place_offset = place_offset
         self.speed_scale = speed_scale
@@ -139,10 +142,10 @@ class ScriptedAgent:
         if stage == "grasp":
             off = self.grasp_offset(base_xy, obs.cube_xyz_m[:2])
             self._plan = motion.plan_grasp(p_ee, yaw_ee, g, base_xy, obs.cube_xyz_m, obs.cube_yaw_rad, off,
-                                           self.speed_scale)
+                                           self.speed_scale, self.timing)
         elif stage == "place":
             off = self.place_offset(base_xy, p_ee[:2])
-            self._plan = motion.plan_place(p_ee, yaw_ee, base_xy, off, self.speed_scale)
+            self._plan = motion.plan_place(p_ee, yaw_ee, base_xy, off, self.speed_scale, self.timing)
         elif stage == "home":
             sl = self.sim.arm_slices[arm]
             _, R_home = self.sim.arms[arm].ee_pose(self.sim.q_home_rad[sl])

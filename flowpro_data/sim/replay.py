@@ -4,10 +4,15 @@ For a preference tuple at state M of a simulator dataset, the simulator is put b
 pose, and which arm holds the cube, inferred from the recorded geometry), a chunk is played open-loop as
 ``train.rollout.ChunkPolicy`` plays one (commands at the control rate, linearly interpolated between the
 chunk's frames) for its first ``n_frames`` frames (both chunks of a tuple for as long, within their valid
-lengths), and then the scripted expert (the scripted agent
-with the true aim, no tremor) takes over; the time from M until the task test first holds is the chunk's
-score. A good label has the chosen chunk finish sooner than the rejected one. The expert alone from M is
-the baseline (and a check that M was reconstructed: from a sound state the expert succeeds).
+lengths), and then the scripted expert (the scripted agent with the true aim, no tremor) takes over;
+the time from M until the task test first holds is the chunk's score. A good label has the chosen chunk
+finish sooner than the rejected one. The expert alone from M is the baseline (and a check that M was
+reconstructed: from a sound state the expert succeeds).
+
+The expert's plans are timed in proportion to what is left of each move (``motion.PROPORTIONAL``), so
+the score resolves progress within a stage; with the agents' own fixed stage durations
+(``motion.NOMINAL``) a chunk that did not finish a stage scores as if it had not moved, and most tuples
+tie.
 
 States at which the task is already solved or decided (the cube rests in or falls into the bin) are not
 genuine failures and are reported apart (``StateReplay.solved_at_m``).
@@ -24,7 +29,7 @@ import numpy as np
 from flowpro_data.dataset import read_frame_table, read_info, read_parquet
 from flowpro_data.errors import DatasetError
 from flowpro_data.keys import FRAME_INDEX, OBS_ENV_STATE, OBS_STATE
-from flowpro_data.sim import scene
+from flowpro_data.sim import motion, scene
 from flowpro_data.sim.physics import BimanualSim
 from flowpro_data.sim.policy import ScriptedAgent
 
@@ -72,11 +77,12 @@ def solved_or_decided(state: SimState) -> bool:
 
 
 def time_to_success(sim: BimanualSim, state: SimState, chunk: np.ndarray | None, n_frames: int, fps: int,
-                    time_limit_s: float) -> float | None:
+                    time_limit_s: float, expert_timing: motion.Timing = motion.PROPORTIONAL) -> float | None:
     """Seconds from M until ``sim.success()`` first holds (None: not within ``time_limit_s``): the chunk's
-    first ``n_frames`` frames open-loop (None: no chunk), then the scripted expert."""
+    first ``n_frames`` frames open-loop (None: no chunk), then the scripted expert, timed by
+    ``expert_timing`` (proportional by default: see :class:`~flowpro_data.sim.motion.Timing`)."""
     sim.reset_to_state(state.q_rad, state.cube_xyz_m, state.cube_yaw_rad, state.held_by)
-    expert = ScriptedAgent(sim)
+    expert = ScriptedAgent(sim, timing=expert_timing)
     dt = 1.0 / sim.params.control_hz
     play_s = 0.0 if chunk is None else n_frames / fps
     i = 0
@@ -134,8 +140,8 @@ def _frames(root: Path) -> tuple[int, dict[tuple[int, int], int], np.ndarray, np
 
 
 def replay_pairs(dataset: Path, pairs: Path, *, n_frames: int, max_states: int | None = None, seed: int = 0,
-                 time_limit_s: float = 15.0, use_valid: bool = True, sim: BimanualSim | None = None
-                 ) -> Iterator[StateReplay]:
+                 time_limit_s: float = 15.0, use_valid: bool = True, sim: BimanualSim | None = None,
+                 expert_timing: motion.Timing = motion.PROPORTIONAL) -> Iterator[StateReplay]:
     """Replay the preference tuples of a pairs table built from ``dataset`` (at most ``max_states`` of them,
     drawn with ``seed``). Both chunks of a tuple play the same number of frames: ``n_frames``, cut to the
     shorter of their valid lengths (the padding past it is no label; ``use_valid=False``, or a table without
@@ -167,7 +173,7 @@ def replay_pairs(dataset: Path, pairs: Path, *, n_frames: int, max_states: int |
         yield StateReplay(
             episode_index=key[0], frame_index=key[1], intervention_index=int(r["intervention_index"]),
             held_by=s.held_by, solved_at_m=solved_or_decided(s),
-            expert_s=time_to_success(sim, s, None, 0, fps, time_limit_s),
+            expert_s=time_to_success(sim, s, None, 0, fps, time_limit_s, expert_timing),
             played_frames=play,
-            chosen_s=time_to_success(sim, s, chunks["chosen"], play, fps, time_limit_s),
-            rejected_s=time_to_success(sim, s, chunks["rejected"], play, fps, time_limit_s))
+            chosen_s=time_to_success(sim, s, chunks["chosen"], play, fps, time_limit_s, expert_timing),
+            rejected_s=time_to_success(sim, s, chunks["rejected"], play, fps, time_limit_s, expert_timing))

@@ -115,3 +115,33 @@ def test_a_custom_policy_can_drive_a_recording(tmp_path) -> None:  # type: ignor
     assert summary.successes == 0 and summary.interventions == 0
     assert summary.durations_s[0] == pytest.approx(1.0, abs=0.03)
     assert policy.resets == 1
+
+
+def test_proportional_timing_resolves_progress_within_a_stage(sim: BimanualSim) -> None:
+    """From states along the expert's own path, the proportionally timed expert's time to finish falls at
+    every sample (progress within a stage counts), and its path from the start succeeds; the nominal
+    timing, which the agents record with, stays flat through the approach, descent and close."""
+    from flowpro_data.sim import motion
+    from flowpro_data.sim.replay import SimState, time_to_success
+
+    sim.reset(Placement(0.22, 0.25, 0.3))
+    agent = ScriptedAgent(sim)
+    dt = 1.0 / sim.params.control_hz
+    samples: list[tuple[float, SimState]] = []
+    for i in range(400):
+        if sim.success():
+            break
+        if i % 15 == 0:
+            samples.append((i * dt, SimState(sim.q_rad.copy(), sim.cube.xyz_m.copy(), sim.cube.yaw_rad,
+                                             sim.cube.held_by)))
+        sim.step(agent.act(sim.observation()))
+    assert sim.success() and len(samples) >= 10
+    togo = {name: [time_to_success(sim, s, None, 0, 30, 15.0, timing) for _, s in samples]
+            for name, timing in (("nominal", motion.NOMINAL), ("proportional", motion.PROPORTIONAL))}
+    assert all(t is not None for ts in togo.values() for t in ts)
+    prop = np.array(togo["proportional"], dtype=np.float64)
+    assert np.all(np.diff(prop) < 0), prop
+    nominal = np.array(togo["nominal"], dtype=np.float64)
+    flat = np.isclose(nominal[1:], nominal[0], atol=1e-9)
+    elapsed = np.array([t for t, _ in samples])[1:]
+    assert flat[elapsed < 1.5].all(), nominal  # approach, descent, close: no credit until the lift
