@@ -9,24 +9,52 @@ fields as the MCAP decoders give, so the streams code treats every format alike.
 The reader offers what :class:`flowpro_data.ingest.reader.LogReader` offers: channels, metadata,
 read problems, and fresh, identical passes over the messages in log-time order. ROS 2 bag metadata's
 ``custom_data`` (rosbag2's free key/value strings) becomes the metadata record ``custom_data``.
+
+Sizes a bag declares are checked before anything is read or decompressed, against ``max_chunk_bytes``
+(recipe ``limits.max_chunk_bytes``), as the MCAP reader does. rosbags opens a bag and reads its index
+(connections, chunk positions, message offsets: bounded by the file's size), but its message iterators
+read and decompress whole ROS 1 chunks and whole ROS 2 rows, whatever their size, and offer no hook to
+refuse one. So the messages are read here, through rosbags' index, with the bound applied:
+
+* ROS 1 (bag format 2.0, http://wiki.ros.org/Bags/Format/2.0): every chunk's header is read first;
+  a chunk whose declared uncompressed ``size`` or whose compressed length is over the limit is skipped
+  alone (a warning names the file, the chunk's topics, time range and size). Decompression (bz2, lz4)
+  never produces more than the chunk declares; a chunk that would, or whose records do not parse, is
+  reported corrupt and skipped alone.
+* ROS 2 sqlite3: the query asks SQLite for ``length(data)`` and fetches a row's blob only when it is
+  within the limit; per-message compression (zstd) is bounded the same way. An oversized message is
+  skipped alone (file, topic, time and size named).
+
+Not bounded here: rosbag2 *file* compression (``.db3.zstd``, ``.mcap.zstd``), which rosbags decompresses
+whole to a temporary file on disk when it opens the bag (the rows of a ``.db3`` are then read as above),
+and the messages of file-compressed MCAP storage, which rosbags' own MCAP reader gives (plain MCAP
+storage is read by the MCAP reader of this package, with its bounds).
 """
 
 from __future__ import annotations
 
+import bz2
+import heapq
+import struct
 import weakref
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
+import apsw
+import lz4.frame
 import yaml
+import zstandard
 from rosbags.highlevel import AnyReader, AnyReaderError
-from rosbags.interfaces import MessageDefinitionFormat
+from rosbags.interfaces import Connection, MessageDefinitionFormat
+from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 from rosbags.typesys import Stores, get_typestore
 
-from flowpro_data.errors import LogError, SchemaError
+from flowpro_data.errors import LogError, SchemaError, clip
 from flowpro_data.ingest.reader import ChannelInfo, ReadProblems
 from flowpro_data.ingest.source import FORMAT_ROS1, FORMATS, LogSource
+from flowpro_data.recipe import DEFAULT_MAX_CHUNK_BYTES
 
 ROS2_CUSTOM_DATA_RECORD = "custom_data"
 """Metadata record name under which a ROS 2 bag's metadata.yaml ``custom_data`` is offered."""
@@ -52,6 +80,179 @@ FORWARD: tuple[tuple[str, str, str], ...] = (
 """(format or "" for any, text in rosbags' error message, a way forward): no error ends at a dead end."""
 
 
+_SLACK = 1 << 16
+"""A ROS 1 chunk's compressed data may exceed the limit by this much (incompressible data grows a little)."""
+_U32 = struct.Struct("<I")
+_ROS1_OP_MSGDATA, _ROS1_OP_CHUNK, _ROS1_OP_CONNECTION = b"\x02", b"\x05", b"\x07"
+_ROS1_CHUNK_HEADER_MAX = 4096
+"""A chunk record's header holds three short fields (op, compression, size): a longer one is corrupt."""
+
+
+class _CorruptError(Exception):
+    """Bag content that does not parse or does not decompress to what it declares."""
+
+
+_BLOCK = 1 << 20
+
+
+def _zstd_bounded(data: bytes, limit: int) -> bytes | None:
+    reader = zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True)
+    parts, got = [], 0
+    while block := reader.read(min(_BLOCK, limit + 1 - got)):
+        got += len(block)
+        if got > limit:
+            return None
+        parts.append(block)
+    return b"".join(parts)
+
+
+def _bz2_bounded(data: bytes, limit: int) -> bytes | None:
+    parts, got, rest = [], 0, data
+    while rest:  # one or more concatenated bz2 streams
+        stream = bz2.BZ2Decompressor()
+        block = stream.decompress(rest, max_length=limit + 1 - got)
+        got += len(block)
+        if got > limit:
+            return None
+        if not stream.eof:
+            raise _CorruptError("its bz2 stream is cut")
+        parts.append(block)
+        rest = stream.unused_data
+    return b"".join(parts)
+
+
+def _lz4_bounded(data: bytes, limit: int) -> bytes | None:
+    out: bytes = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=limit + 1)
+    return None if len(out) > limit else out
+
+
+DECOMPRESSORS: dict[str, Callable[[bytes, int], bytes | None]] = {
+    "none": lambda data, limit: data if len(data) <= limit else None,
+    "bz2": _bz2_bounded,
+    "lz4": _lz4_bounded,
+    "zstd": _zstd_bounded,
+}
+"""Compression (a ROS 1 chunk's ``compression`` field; rosbag2's per-message compression format) ->
+(data, limit) -> the decompressed bytes, or None as soon as they pass ``limit`` (never more than
+``limit + 1`` bytes are produced, so what a chunk declares, or the limit, bounds memory)."""
+
+
+def decompress_bounded(compression: str, data: bytes, limit: int) -> bytes | None:
+    """``data`` decompressed; None when that is more than ``limit`` bytes; _CorruptError when it does not
+    decompress or its compression is unknown."""
+    decompress = DECOMPRESSORS.get(compression)
+    if decompress is None:
+        raise _CorruptError(f"compression {clip(repr(compression))} is not supported; supported: "
+                            f"{', '.join(DECOMPRESSORS)}")
+    try:
+        return decompress(data, limit)
+    except _CorruptError:
+        raise
+    except Exception as exc:  # what a decompressor says of bad data
+        raise _CorruptError(f"{type(exc).__name__}: {clip(exc)}") from None
+
+
+def _ros1_fields(raw: bytes | memoryview) -> dict[str, bytes]:
+    """The ``name=value`` fields of a ROS 1 record header (each a u32 length, then the field)."""
+    fields: dict[str, bytes] = {}
+    pos = 0
+    while pos < len(raw):
+        if pos + 4 > len(raw):
+            raise _CorruptError("a header field's length is cut")
+        (n,) = _U32.unpack_from(raw, pos)
+        pos += 4
+        if n > len(raw) - pos:
+            raise _CorruptError(f"a header field declares {n} bytes, {len(raw) - pos} remain")
+        name, sep, value = bytes(raw[pos:pos + n]).partition(b"=")
+        if not sep:
+            raise _CorruptError("a header field has no '='")
+        fields[name.decode("latin-1")] = value
+        pos += n
+    return fields
+
+
+def _u32_field(fields: dict[str, bytes], name: str) -> int:
+    value = fields.get(name)
+    if value is None or len(value) != 4:
+        raise _CorruptError(f"its header has no 4-byte {name!r} field")
+    return int(_U32.unpack(value)[0])
+
+
+@dataclass(frozen=True)
+class _Ros1Chunk:
+    """A ROS 1 chunk record's header, read before its data (which may be large or a bomb)."""
+
+    pos: int
+    compression: str
+    size: int
+    """The uncompressed size the chunk declares."""
+    data_pos: int
+    data_length: int
+
+
+def _ros1_chunk_head(f: IO[bytes], pos: int, file_size: int) -> _Ros1Chunk:
+    """The header of the chunk record at byte ``pos``; _CorruptError unless it is one that fits in the file."""
+    f.seek(pos)
+    raw = f.read(4)
+    if len(raw) < 4:
+        raise _CorruptError("the file ends in its header")
+    (header_length,) = _U32.unpack(raw)
+    if header_length > _ROS1_CHUNK_HEADER_MAX:
+        raise _CorruptError(f"its header declares {header_length} bytes")
+    header = f.read(header_length + 4)
+    if len(header) < header_length + 4:
+        raise _CorruptError("the file ends in its header")
+    fields = _ros1_fields(header[:header_length])
+    if fields.get("op") != _ROS1_OP_CHUNK:
+        raise _CorruptError("it is no chunk record")
+    (data_length,) = _U32.unpack_from(header, header_length)
+    data_pos = pos + 4 + header_length + 4
+    if data_pos + data_length > file_size:
+        raise _CorruptError(f"its data ({data_length} bytes) runs past the end of the file ({file_size} bytes)")
+    return _Ros1Chunk(pos, fields.get("compression", b"").decode("latin-1"), _u32_field(fields, "size"),
+                      data_pos, data_length)
+
+
+def _ros1_chunk_data(head: _Ros1Chunk, data: bytes) -> bytes:
+    """A ROS 1 chunk's records: exactly the ``size`` bytes it declares, or _CorruptError (more is never
+    produced, so a lying header cannot make a bomb)."""
+    out = decompress_bounded(head.compression, data, head.size)
+    if out is None:
+        raise _CorruptError(f"it decompresses to more than the {head.size} bytes it declares")
+    if len(out) < head.size:
+        raise _CorruptError(f"it decompresses to {len(out)} bytes, not the {head.size} it declares")
+    return out
+
+
+def _ros1_chunk_records(data: bytes) -> dict[int, tuple[int, memoryview]]:
+    """Offset in the chunk -> (connection id, message data) of every message data record of decompressed chunk
+    data (connection records are skipped); _CorruptError when a record does not parse."""
+    view = memoryview(data)
+    out: dict[int, tuple[int, memoryview]] = {}
+    pos = 0
+    while pos < len(view):
+        start = pos
+        parts = []
+        for what in ("header", "data"):
+            if pos + 4 > len(view):
+                raise _CorruptError(f"the record at byte offset {start} of the decompressed chunk is cut")
+            (n,) = _U32.unpack_from(view, pos)
+            pos += 4
+            if n > len(view) - pos:
+                raise _CorruptError(f"corrupt record at byte offset {start} of the decompressed chunk: its {what} "
+                                    f"length says {n} bytes, {len(view) - pos} remain")
+            parts.append(view[pos:pos + n])
+            pos += n
+        fields = _ros1_fields(parts[0])
+        op = fields.get("op")
+        if op == _ROS1_OP_MSGDATA:
+            out[start] = (_u32_field(fields, "conn"), parts[1])
+        elif op != _ROS1_OP_CONNECTION:
+            raise _CorruptError(f"corrupt record at byte offset {start} of the decompressed chunk: op {op!r} is "
+                                "neither message data nor a connection")
+    return out
+
+
 @dataclass(frozen=True)
 class BagMessage:
     """One bag message in the shape the streams code reads from MCAP messages."""
@@ -61,10 +262,14 @@ class BagMessage:
 
 
 class RosbagReader:
-    """Streams the messages of a ROS 1 bag or a ROS 2 sqlite3 bag; collects channels and metadata."""
+    """Streams the messages of a ROS 1 bag or a ROS 2 sqlite3 bag; collects channels and metadata.
 
-    def __init__(self, source: LogSource) -> None:
+    ``max_chunk_bytes`` (recipe ``limits.max_chunk_bytes``) bounds a ROS 1 chunk and a ROS 2 message.
+    """
+
+    def __init__(self, source: LogSource, max_chunk_bytes: int = DEFAULT_MAX_CHUNK_BYTES) -> None:
         self.source = source
+        self.max_chunk_bytes = max_chunk_bytes
         self.problems = ReadProblems()
         self.metadata: dict[str, dict[str, str]] = {}
         self._bag = _open(source)
@@ -85,15 +290,152 @@ class RosbagReader:
                 self.metadata[ROS2_CUSTOM_DATA_RECORD] = custom
 
     def messages(self) -> Iterator[tuple[ChannelInfo, BagMessage]]:
-        """Every message in log-time order (a fresh, identical pass each call)."""
+        """Every readable message in log-time order (a fresh, identical pass each call)."""
         self.problems = ReadProblems()
         try:
-            for conn, t_ns, raw in self._bag.messages():
+            for conn, t_ns, raw in self._raw_messages():
                 yield self.channels[self._key_of[id(conn)]], BagMessage(int(t_ns), bytes(raw))
-        except (AnyReaderError, OSError, ValueError, KeyError) as exc:
+        except (AnyReaderError, OSError, ValueError, KeyError, apsw.Error) as exc:
             self.problems.truncated = True
             self.problems.warnings.append(f"file {self.source.name}: unreadable from here on "
-                                          f"({type(exc).__name__}: {exc}); kept the messages before it")
+                                          f"({type(exc).__name__}: {clip(exc)}); kept the messages before it")
+
+    def _raw_messages(self) -> Iterator[tuple[Connection, int, bytes | memoryview]]:
+        """(connection, log time, serialised message), in the order rosbags' own iterators give them: ROS 1
+        files merged by time, ROS 2 storage files one after the other, each by time."""
+        if self.source.format == FORMAT_ROS1:
+            return heapq.merge(*(self._ros1_file(r) for r in self._bag.readers), key=lambda m: m[1])
+        (bag,) = self._bag.readers
+        storages = getattr(bag.storage, "storages", [bag.storage])
+        if not all(isinstance(s, Sqlite3Reader) for s in storages):
+            return self._bag.messages()  # MCAP storage (file-compressed): rosbags' own reader, unbounded
+        names = self.source.files if len(self.source.files) == len(storages) else [s.path for s in storages]
+        compression = bag.compression_mode if bag.compression_mode == "message" else None
+        fmt = str(bag.compression_format or "")
+        return (m for storage, name in zip(storages, names, strict=True)
+                for m in self._sqlite3_file(storage, Path(name), fmt if compression else None))
+
+    # ---------------------------------------------------------------------------------------- ROS 1
+
+    def _ros1_file(self, reader: Any) -> Iterator[tuple[Connection, int, memoryview]]:
+        """The messages of one ROS 1 bag file (a rosbags ``rosbag1.Reader``, open): its index merged by time,
+        each chunk checked against the limit before it is read, decompressed within its declared size."""
+        path = Path(reader.path)
+        by_id: dict[int, Connection] = {c.id: c for c in reader.connections}
+        with open(path, "rb") as f:
+            file_size = f.seek(0, 2)
+            chunks: dict[int, _Ros1Chunk] = {}
+            oversized: list[tuple[Any, _Ros1Chunk]] = []
+            for info in reader.chunk_infos:
+                try:
+                    head = _ros1_chunk_head(f, info.pos, file_size)
+                except _CorruptError as exc:
+                    self._corrupt_chunk(path, info.pos, str(exc))
+                    continue
+                if head.size > self.max_chunk_bytes or head.data_length > self.max_chunk_bytes + _SLACK:
+                    oversized.append((info, head))
+                else:
+                    chunks[info.pos] = head
+            if oversized:
+                self._oversized_chunks(path, reader, oversized, by_id)
+            current, records = -1, {}
+            for entry in heapq.merge(*(reader.indexes[c.id] for c in reader.connections)):
+                if entry.chunk_pos not in chunks:
+                    continue
+                if entry.chunk_pos != current:
+                    head = chunks[entry.chunk_pos]
+                    f.seek(head.data_pos)
+                    try:
+                        records = _ros1_chunk_records(_ros1_chunk_data(head, f.read(head.data_length)))
+                    except _CorruptError as exc:
+                        del chunks[entry.chunk_pos]
+                        self._corrupt_chunk(path, entry.chunk_pos, str(exc))
+                        continue
+                    current = entry.chunk_pos
+                found = records.get(entry.offset)
+                conn = by_id.get(found[0]) if found is not None else None
+                if found is None or conn is None:
+                    self.problems.corrupt_records += 1
+                    self.problems.warnings.append(
+                        f"file {path}: the index points at no message at byte offset {entry.offset} of the chunk at "
+                        f"byte {entry.chunk_pos} (logged at {entry.time} ns); skipped it")
+                    continue
+                yield conn, entry.time, found[1]
+
+    def _oversized_chunks(self, path: Path, reader: Any, oversized: list[tuple[Any, _Ros1Chunk]],
+                          by_id: dict[int, Connection]) -> None:
+        """One warning per chunk over the limit: its topics, message count and log-time range from the index."""
+        span: dict[int, list[int]] = {head.pos: [] for _, head in oversized}
+        for conn in reader.connections:
+            for entry in reader.indexes[conn.id]:
+                if entry.chunk_pos in span:
+                    span[entry.chunk_pos].append(entry.time)
+        for info, head in oversized:
+            times = span[head.pos]
+            topics = sorted({by_id[i].topic for i in info.connection_counts if i in by_id})
+            when = f", logged between {min(times)} and {max(times)} ns" if times else ""
+            self.problems.oversized += 1
+            self.problems.warnings.append(
+                f"file {path}: skipped a chunk of {max(head.size, head.data_length)} bytes at byte {head.pos} "
+                f"({len(times)} message(s) on {clip(', '.join(topics)) or 'no topic'}{when}): more than the limit "
+                f"of {self.max_chunk_bytes} bytes (recipe limits.max_chunk_bytes); the rest was kept")
+
+    def _corrupt_chunk(self, path: Path, pos: int, why: str) -> None:
+        self.problems.corrupt_chunks += 1
+        self.problems.warnings.append(f"file {path}: corrupt chunk at byte {pos} ({clip(why)}); its messages were "
+                                      "lost, the rest was kept")
+
+    # ---------------------------------------------------------------------------------------- ROS 2
+
+    def _sqlite3_file(self, storage: Sqlite3Reader, path: Path, compression: str | None
+                      ) -> Iterator[tuple[Connection, int, bytes]]:
+        """The messages of one rosbag2 sqlite3 file (a rosbags storage reader, open), by time; a row's blob is
+        fetched only when SQLite says it is within the limit (``length`` reads the record header, not the
+        blob), and a compressed one is decompressed within the limit."""
+        bag_conns = self._bag.connections
+        conn_of: dict[int, Connection] = {}
+        topic_of: dict[int, str] = {}
+        for own in storage.connections:  # the bag's connection each of the file's topics belongs to
+            match = next((c for c in bag_conns if c.topic == own.topic and c.msgtype == own.msgtype
+                          and c.ext == own.ext and (not c.digest or not own.digest or c.digest == own.digest)), None)
+            if match is not None:
+                conn_of[own.id] = match
+                topic_of[own.id] = own.topic
+        if not conn_of:
+            return
+        assert storage.dbconn is not None
+        limit = self.max_chunk_bytes
+        ids = sorted(conn_of)
+        rows = storage.dbconn.execute(
+            "SELECT topic_id, timestamp, length(data), CASE WHEN length(data) <= ? THEN data END FROM messages "
+            f"WHERE topic_id IN ({','.join('?' * len(ids))}) ORDER BY timestamp", [limit, *ids])
+        skipped: dict[str, int] = {}
+        for topic_id, t_ns, length, data in rows:
+            why = f"a message of {length} bytes" if data is None else None
+            if why is None and compression is not None:
+                try:
+                    data = decompress_bounded(compression, bytes(data), limit)
+                except _CorruptError as exc:
+                    self.problems.corrupt_records += 1
+                    self.problems.warnings.append(f"file {path}, topic {clip(topic_of[topic_id])}: corrupt message "
+                                                  f"logged at {t_ns} ns ({clip(exc)}); skipped it")
+                    continue
+                if data is None:
+                    why = f"a message that decompresses to more than {limit} bytes ({length} compressed)"
+            if why is not None:
+                topic = topic_of[topic_id]
+                skipped[topic] = skipped.get(topic, 0) + 1
+                self.problems.oversized += 1
+                if skipped[topic] == 1:
+                    self.problems.warnings.append(
+                        f"file {path}, topic {clip(topic)}: skipped {why} logged at {t_ns} ns: more than the limit "
+                        f"of {limit} bytes (recipe limits.max_chunk_bytes); the rest was kept")
+                continue
+            yield conn_of[topic_id], t_ns, data
+        for topic, n in skipped.items():
+            if n > 1:
+                self.problems.warnings.append(f"file {path}, topic {clip(topic)}: skipped {n} messages larger than "
+                                              f"{limit} bytes in all")
 
     def topics(self) -> list[str]:
         """The bag's topics (known from its index before any pass)."""

@@ -118,7 +118,7 @@ class LogMessages(Protocol):
 def open_log(source: LogSource, max_chunk_bytes: int | None = None) -> LogMessages:
     """A reader for ``source``: LogReader for MCAP, RosbagReader for ROS bags (both offer channels,
     metadata, problems, messages(), topics() and make_decoders()). Heavy imports happen here.
-    ``max_chunk_bytes``: the MCAP reader's bound on a chunk or record (recipe limits.max_chunk_bytes)."""
+    ``max_chunk_bytes``: both readers' bound on a chunk, record or bag message (recipe limits.max_chunk_bytes)."""
     if source.format == FORMAT_MCAP:
         from flowpro_data.ingest.reader import LogReader
 
@@ -129,7 +129,7 @@ def open_log(source: LogSource, max_chunk_bytes: int | None = None) -> LogMessag
         return LogReader(source) if max_chunk_bytes is None else LogReader(source, max_chunk_bytes)
     from flowpro_data.ingest.rosbag_reader import RosbagReader
 
-    return RosbagReader(source)
+    return RosbagReader(source) if max_chunk_bytes is None else RosbagReader(source, max_chunk_bytes)
 
 
 def _inside(path: Path, root: Path) -> bool:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import base64
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -57,10 +57,18 @@ Transform = Callable[[Typestore, str, str, Any, bool], tuple[str, str, Any] | No
 or None to copy the message as it is."""
 
 
+ROS1_COMPRESSION = {"bz2": Writer1.CompressionFormat.BZ2, "lz4": Writer1.CompressionFormat.LZ4}
+
+
 def copy_mcap_to_bag(mcap_path: Path, out: Path, kind: str, *, custom_data: dict[str, str] | None = None,
-                     transform: Transform | None = None, compressed: bool = False) -> Path:
+                     transform: Transform | None = None, compressed: bool = False,
+                     ros1_compression: str | None = None, chunk_bytes: int | None = None,
+                     message_compression: bool = False, blobs: Sequence[tuple[int, str, str]] = ()) -> Path:
     """Write ``out`` (a .bag file for kind "ros1", a bag directory for "ros2-sqlite3" or "ros2-mcap") with the
-    log's messages; ``compressed``: rosbag2's file compression (zstd)."""
+    log's messages; ``compressed``: rosbag2's file compression (zstd), ``message_compression``: rosbag2's
+    per-message compression (zstd); ``ros1_compression`` ("bz2", "lz4") and ``chunk_bytes`` (the writer's
+    chunk threshold) for ROS 1 chunks. ``blobs``: extra std_msgs/String messages (log time, topic, text)
+    written at their log time, in a ROS 1 bag each in a chunk of its own."""
     ros1 = kind == "ros1"
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     factory = DecoderFactory()
@@ -69,13 +77,35 @@ def copy_mcap_to_bag(mcap_path: Path, out: Path, kind: str, *, custom_data: dict
     writer: Any = Writer1(out) if ros1 else Writer2(out, version=9, storage_plugin=storage)
     if compressed:
         writer.set_compression(CompressionMode.FILE, CompressionFormat.ZSTD)
+    if message_compression:
+        writer.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
+    if ros1_compression:
+        writer.set_compression(ROS1_COMPRESSION[ros1_compression])
+    if chunk_bytes is not None:
+        writer.chunk_threshold = chunk_bytes
     connections: dict[tuple[str, str], Any] = {}
+    pending = sorted(blobs)
+
+    def write_blobs(before_ns: int) -> None:
+        while pending and pending[0][0] <= before_ns:
+            t_ns, topic, text = pending.pop(0)
+            if ros1:
+                writer.write_chunk(writer.chunks[-1])  # close the open chunk: the blob gets one of its own
+            if (topic, STRING) not in connections:
+                connections[(topic, STRING)] = writer.add_connection(topic, STRING, typestore=ts)
+            obj = ts.types[STRING](data=text)
+            data = ts.serialize_ros1(obj, STRING) if ros1 else ts.serialize_cdr(obj, STRING)
+            writer.write(connections[(topic, STRING)], t_ns, bytes(data))
+            if ros1:
+                writer.write_chunk(writer.chunks[-1])
+
     with open(mcap_path, "rb") as f:
         reader = make_reader(f)
         with writer:
             for key, value in (custom_data or {}).items():  # ROS 2 only: ROS 1 bags have no such field
                 writer.set_custom_data(key, value)
             for schema, channel, message in reader.iter_messages(log_time_order=True):
+                write_blobs(message.log_time)
                 if channel.message_encoding == "json":
                     assert channel.topic == profile.TOPIC_EVENTS, channel.topic
                     typename, obj = STRING, ts.types[STRING](data=message.data.decode())
@@ -93,6 +123,7 @@ def copy_mcap_to_bag(mcap_path: Path, out: Path, kind: str, *, custom_data: dict
                     connections[conn_key] = writer.add_connection(topic, typename, typestore=ts)
                 data = ts.serialize_ros1(obj, typename) if ros1 else ts.serialize_cdr(obj, typename)
                 writer.write(connections[conn_key], message.log_time, bytes(data))
+            write_blobs(2**63)
     return out
 
 
