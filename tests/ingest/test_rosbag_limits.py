@@ -1,0 +1,332 @@
+"""Size limits on ROS bags (issue 11, item 3, for the bag reader): a ROS 1 chunk or a ROS 2 sqlite3 message over
+the recipe's ``limits.max_chunk_bytes`` is skipped alone, named by file, topic, time and size, without being
+read; decompression never produces more than a chunk declares; raw sensor_msgs/Image frames over
+``limits.max_image_pixels`` are dropped alone. The bags are written by the tests (bag_factories), the bombs are
+patched into them, and the memory checks read the ingest child's own peak RSS (VmHWM)."""
+
+from __future__ import annotations
+
+import bz2
+import json
+import re
+import sqlite3
+import struct
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+import zstandard
+from bag_factories import copy_mcap_to_bag, raw_images
+from factories import T0_NS, LogSpec, write_log
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.store import Typestore
+from test_hostile import peak_rss_bytes
+
+from flowpro_data import profile
+from flowpro_data.ingest.cli import main as ingest_main
+from flowpro_data.ingest.rosbag_reader import RosbagReader
+from flowpro_data.ingest.source import discover_logs
+
+S = 1_000_000_000
+BLOB_TOPIC = "/debug/blob"
+BLOB_NS = T0_NS + 2 * S + 12_345  # inside the first episode
+LIMIT = 64 * 1024
+SMALL_CHUNKS = 16 * 1024  # the ROS 1 writer's chunk threshold: chunks of about 16-20 KiB, far under LIMIT
+
+
+def ingest(inputs: list[Path], out: Path, *extra: str) -> tuple[int, dict[str, Any]]:
+    report = out.parent / f"{out.name}.report.json"
+    code = ingest_main([*map(str, inputs), "--out", str(out), "--codec", "h264", "--report", str(report), "-q",
+                        *extra])
+    return code, json.loads(report.read_text())
+
+
+def ingest_child(log: Path, out: Path, *extra: str) -> tuple[int, int, dict[str, Any]]:
+    """Ingest in a child process: (exit status, the child's peak resident memory in bytes, the report)."""
+    report = out.parent / f"{out.name}.report.json"
+    code, rss = peak_rss_bytes([str(log), "--out", str(out), "--codec", "h264", "--report", str(report), "-q",
+                                *extra])
+    return code, rss, json.loads(report.read_text())
+
+
+def limits_recipe(path: Path, **limits: int) -> Path:
+    path.write_text('name = "limits"\n[limits]\n' + "".join(f"{k} = {v}\n" for k, v in limits.items()))
+    return path
+
+
+def frames(root: Path) -> pd.DataFrame:
+    return pd.concat([pq.read_table(p).to_pandas() for p in sorted((root / "data").rglob("*.parquet"))],
+                     ignore_index=True)
+
+
+def bag_path(tmp: Path, name: str, kind: str) -> Path:
+    return tmp / (f"{name}.bag" if kind == "ros1" else name)
+
+
+@pytest.fixture(scope="module")
+def mcap_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("mcap") / "session.mcap"
+    write_log(path, LogSpec(episodes=1, cameras=("top",)), seed=4)
+    return path
+
+
+# ------------------------------------------------------------------ the bounded reader reads what rosbags reads
+
+@pytest.mark.parametrize(("kind", "options"), [
+    ("ros1", {}), ("ros1", {"ros1_compression": "bz2"}), ("ros1", {"ros1_compression": "lz4"}),
+    ("ros2-sqlite3", {}), ("ros2-sqlite3", {"message_compression": True}), ("ros2-sqlite3", {"compressed": True}),
+])
+def test_the_bounded_reader_gives_what_rosbags_gives(kind: str, options: dict[str, Any], mcap_log: Path,
+                                                     tmp_path: Path) -> None:
+    """Same messages, same order, same bytes as rosbags' own iterator, over many chunks."""
+    bag = copy_mcap_to_bag(mcap_log, bag_path(tmp_path, "b", kind), kind, chunk_bytes=SMALL_CHUNKS, **options)
+    (source,) = discover_logs([bag])
+    reader = RosbagReader(source)
+    ours = [(info.topic, msg.log_time, msg.data) for info, msg in reader.messages()]
+    assert not reader.problems.recovered, reader.problems
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as theirs:
+        expected = [(c.topic, int(t), bytes(raw)) for c, t, raw in theirs.messages()]
+        if kind == "ros1":
+            assert len(theirs.readers[0].chunk_infos) > 20
+    assert len(ours) > 1000 and ours == expected
+    assert [m for _, m in reader.messages()] == [m for _, m in reader.messages()]  # passes are identical
+
+
+# ------------------------------------------------------------------ an oversized chunk or message is skipped alone
+
+def blob_text(compressible: bool, n: int = 200_000) -> str:
+    rng = np.random.default_rng(0)
+    return "x" * n if compressible else rng.integers(0, 16, n).astype(np.uint8).tobytes().hex()[:n]
+
+
+@pytest.fixture(scope="module")
+def clean_datasets(mcap_log: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The datasets of the bags without the blob, per kind (what the bags with it must give)."""
+    out = {}
+    for kind in ("ros1", "ros2-sqlite3"):
+        d = tmp_path_factory.mktemp(kind)
+        bag = copy_mcap_to_bag(mcap_log, bag_path(d, "clean", kind), kind, chunk_bytes=SMALL_CHUNKS)
+        code, rep = ingest([bag], d / "ds")
+        assert code == 0, rep
+        out[kind] = d / "ds"
+    return out
+
+
+@pytest.mark.parametrize(("kind", "options", "compressible"), [
+    ("ros1", {}, False), ("ros1", {"ros1_compression": "bz2"}, True),
+    ("ros2-sqlite3", {}, False), ("ros2-sqlite3", {"message_compression": True}, False),
+    ("ros2-sqlite3", {"message_compression": True}, True),  # 200 KB of "x": small on disk, over the limit unpacked
+])
+def test_an_oversized_chunk_or_message_is_skipped_alone(kind: str, options: dict[str, Any], compressible: bool,
+                                                        mcap_log: Path, clean_datasets: dict[str, Path],
+                                                        tmp_path: Path) -> None:
+    bag = copy_mcap_to_bag(mcap_log, bag_path(tmp_path, "blob", kind), kind, chunk_bytes=SMALL_CHUNKS,
+                           blobs=[(BLOB_NS, BLOB_TOPIC, blob_text(compressible))], **options)
+    recipe = limits_recipe(tmp_path / "r.toml", max_chunk_bytes=LIMIT)
+    code, rep = ingest([bag], tmp_path / "ds", "--recipe", str(recipe))
+    (entry,) = rep["logs"]
+    assert code == 1 and entry["status"] == "partial", rep  # ingested, flagged as partly recovered
+    limit_text = f"more than the limit of {LIMIT} bytes (recipe limits.max_chunk_bytes); the rest was kept"
+    skipped = [w for w in entry["warnings"] if "skipped" in w and limit_text in w]
+    assert len(skipped) == 1, entry["warnings"]
+    if kind == "ros1":
+        found = re.search(rf"^file {re.escape(str(bag))}: skipped a chunk of (\d+) bytes at byte \d+ \(1 message\(s\) "
+                          rf"on {BLOB_TOPIC}, logged between {BLOB_NS} and {BLOB_NS} ns\)", skipped[0])
+        assert found, skipped[0]
+        assert 200_000 < int(found.group(1)) < 200_000 + 1024  # the blob's own chunk, not a neighbour's
+    else:
+        (db3,) = bag.glob("*.db3")
+        with sqlite3.connect(db3) as db:
+            (stored,) = db.execute("SELECT length(data) FROM messages JOIN topics ON topic_id = topics.id "
+                                   "WHERE name = ?", (BLOB_TOPIC,)).fetchone()
+        db.close()
+        what = (f"a message that decompresses to more than {LIMIT} bytes ({stored} compressed)" if compressible
+                else f"a message of {stored} bytes")
+        assert skipped[0].startswith(f"file {db3}, topic {BLOB_TOPIC}: skipped {what} logged at {BLOB_NS} ns"), \
+            skipped[0]
+    a, b = frames(clean_datasets[kind]), frames(tmp_path / "ds")  # every other message was read
+    assert list(a.columns) == list(b.columns) and len(a) == len(b)
+    for col in a.columns:
+        np.testing.assert_array_equal(np.stack(a[col].to_numpy()), np.stack(b[col].to_numpy()), err_msg=col)
+
+
+# ------------------------------------------------------------------ bombs: memory stays bounded
+
+def bz2_zeros(total: int, stream: int = 256 << 20) -> bytes:
+    """``total`` zero bytes as concatenated bz2 streams (a few KB)."""
+    assert total % stream == 0
+    return bz2.compress(bytes(stream), 9) * (total // stream)
+
+
+def zstd_zeros(total: int, frame: int = 64 << 20) -> bytes:
+    """``total`` zero bytes as concatenated zstd frames (about 130 KB for 4 GiB)."""
+    assert total % frame == 0
+    return zstandard.ZstdCompressor(level=1).compress(bytes(frame)) * (total // frame)
+
+
+def ros1_chunk_of(bag: Path, topic: str) -> tuple[int, int, int]:
+    """(position of the chunk record, of its 4-byte ``size`` value, of its data) of the one chunk that holds
+    ``topic``, parsed after the ROS 1 bag format 2.0 (http://wiki.ros.org/Bags/Format/2.0)."""
+    with AnyReader([bag]) as reader:
+        (r1,) = reader.readers
+        (conn,) = [c for c in r1.connections if c.topic == topic]
+        (pos,) = [info.pos for info in r1.chunk_infos if conn.id in info.connection_counts]
+    raw = bag.read_bytes()
+    (header_length,) = struct.unpack_from("<I", raw, pos)
+    at, size_at = pos + 4, -1
+    while at < pos + 4 + header_length:
+        (n,) = struct.unpack_from("<I", raw, at)
+        if raw[at + 4:at + 9] == b"size=":
+            size_at = at + 9
+        at += 4 + n
+    assert size_at > 0
+    return pos, size_at, pos + 4 + header_length + 4
+
+
+def patch_ros1_chunk(bag: Path, out: Path, topic: str, data: bytes, size: int) -> int:
+    """A copy of ``bag`` whose chunk holding ``topic`` has ``data`` (zero-padded to the chunk's length) and
+    declares ``size`` uncompressed bytes; returns the chunk's position. Nothing else moves."""
+    pos, size_at, data_at = ros1_chunk_of(bag, topic)
+    raw = bytearray(bag.read_bytes())
+    (length,) = struct.unpack_from("<I", raw, data_at - 4)
+    assert len(data) <= length
+    raw[data_at:data_at + length] = data + bytes(length - len(data))
+    struct.pack_into("<I", raw, size_at, size)
+    out.write_bytes(bytes(raw))
+    return pos
+
+
+@pytest.fixture(scope="module")
+def ros1_base(mcap_log: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
+    """A bz2 ROS 1 bag with a 200 KB blob in a chunk of its own, and the peak memory of ingesting it."""
+    d = tmp_path_factory.mktemp("ros1base")
+    bag = copy_mcap_to_bag(mcap_log, d / "base.bag", "ros1", ros1_compression="bz2",
+                           blobs=[(BLOB_NS, BLOB_TOPIC, blob_text(False))])
+    code, rss, rep = ingest_child(bag, d / "ds")
+    assert code == 0, rep
+    return bag, rss
+
+
+BOMB = 4 << 30
+
+
+@pytest.mark.parametrize("declared", ["oversized", "lying"])
+def test_a_ros1_bz2_bomb_chunk_is_skipped_and_memory_stays_bounded(declared: str, ros1_base: tuple[Path, int],
+                                                                   tmp_path: Path) -> None:
+    """The blob's chunk replaced by 4 GiB of bz2-compressed zeros (3 KB), declaring 4 GiB - 1 (over the default
+    limit: never read) or its old size (under it: decompression stops one byte past it)."""
+    bag, base_rss = ros1_base
+    bomb = tmp_path / "bomb.bag"
+    _, old_size_at, _ = ros1_chunk_of(bag, BLOB_TOPIC)
+    (old_size,) = struct.unpack_from("<I", bag.read_bytes(), old_size_at)
+    size = BOMB - 1 if declared == "oversized" else old_size
+    pos = patch_ros1_chunk(bag, bomb, BLOB_TOPIC, bz2_zeros(BOMB), size)
+    code, rss, rep = ingest_child(bomb, tmp_path / "ds")
+    assert rss - base_rss < BOMB // 8, (rss, base_rss)
+    (entry,) = rep["logs"]
+    assert code == 1 and entry["status"] == "partial" and entry["episodes"] == 2, rep
+    if declared == "oversized":
+        expected = (f"file {bomb}: skipped a chunk of {BOMB - 1} bytes at byte {pos} (1 message(s) on {BLOB_TOPIC}, "
+                    f"logged between {BLOB_NS} and {BLOB_NS} ns): more than the limit of {256 << 20} bytes")
+    else:
+        expected = (f"file {bomb}: corrupt chunk at byte {pos} (it decompresses to more than the {old_size} bytes "
+                    "it declares); its messages were lost, the rest was kept")
+    assert any(expected in w for w in entry["warnings"]), entry["warnings"]
+
+
+@pytest.fixture(scope="module")
+def ros2_base(mcap_log: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
+    """A ROS 2 sqlite3 bag with per-message zstd compression and a blob, and the peak memory of ingesting it."""
+    d = tmp_path_factory.mktemp("ros2base")
+    bag = copy_mcap_to_bag(mcap_log, d / "base", "ros2-sqlite3", message_compression=True,
+                           blobs=[(BLOB_NS, BLOB_TOPIC, blob_text(False))])
+    code, rss, rep = ingest_child(bag, d / "ds")
+    assert code == 0, rep
+    return bag, rss
+
+
+def patch_ros2_blob(bag: Path, out: Path, data: bytes | None = None, zeros: int = 0) -> Path:
+    """A copy of the bag directory whose blob row holds ``data`` (or a zero blob of ``zeros`` bytes)."""
+    out.mkdir()
+    for f in bag.iterdir():
+        (out / f.name).write_bytes(f.read_bytes())
+    (db3,) = out.glob("*.db3")
+    with sqlite3.connect(db3) as db:
+        (topic_id,) = db.execute("SELECT id FROM topics WHERE name = ?", (BLOB_TOPIC,)).fetchone()
+        if data is not None:
+            db.execute("UPDATE messages SET data = ? WHERE topic_id = ?", (data, topic_id))
+        else:
+            db.execute("UPDATE messages SET data = zeroblob(?) WHERE topic_id = ?", (zeros, topic_id))
+    db.close()
+    return db3
+
+
+def test_a_ros2_zstd_bomb_message_is_skipped_and_memory_stays_bounded(ros2_base: tuple[Path, int],
+                                                                     tmp_path: Path) -> None:
+    bag, base_rss = ros2_base
+    db3 = patch_ros2_blob(bag, tmp_path / "bomb", data=zstd_zeros(BOMB))
+    recipe = limits_recipe(tmp_path / "r.toml", max_chunk_bytes=1 << 20)
+    code, rss, rep = ingest_child(tmp_path / "bomb", tmp_path / "ds", "--recipe", str(recipe))
+    assert rss - base_rss < BOMB // 8, (rss, base_rss)
+    (entry,) = rep["logs"]
+    assert code == 1 and entry["episodes"] == 2, rep
+    assert any(w.startswith(f"file {db3}, topic {BLOB_TOPIC}: skipped a message that decompresses to more than "
+                            f"{1 << 20} bytes") and f"logged at {BLOB_NS} ns" in w for w in entry["warnings"]), \
+        entry["warnings"]
+
+
+def test_a_large_sqlite3_row_is_not_fetched(mcap_log: Path, tmp_path: Path) -> None:
+    """A 192 MiB row and a 1 MiB limit: SQLite's length() tells the size, the blob itself is never loaded."""
+    d = tmp_path / "plain"
+    d.mkdir()
+    bag = copy_mcap_to_bag(mcap_log, d / "base", "ros2-sqlite3", blobs=[(BLOB_NS, BLOB_TOPIC, blob_text(False))])
+    recipe = limits_recipe(tmp_path / "r.toml", max_chunk_bytes=1 << 20)
+    code, base_rss, rep = ingest_child(bag, d / "ds", "--recipe", str(recipe))
+    assert code == 0, rep
+    big = 192 << 20
+    db3 = patch_ros2_blob(bag, tmp_path / "big", zeros=big)
+    code, rss, rep = ingest_child(tmp_path / "big", tmp_path / "ds", "--recipe", str(recipe))
+    assert rss - base_rss < big // 4, (rss, base_rss)  # fetching it would take the row twice over (blob, bytes)
+    assert code == 1 and rep["logs"][0]["episodes"] == 2, rep
+    assert any(f"file {db3}, topic {BLOB_TOPIC}: skipped a message of {big} bytes logged at {BLOB_NS} ns" in w
+               for w in rep["logs"][0]["warnings"]), rep
+
+
+# ------------------------------------------------------------------ raw images over the pixel limit
+
+def one_large_frame(frame: int) -> Any:
+    """raw_images("rgb8"), but frame ``frame`` of /camera/top is twice as large each way (96x128)."""
+    base = raw_images("rgb8")
+    seen = {"n": 0}
+
+    def transform(ts: Typestore, topic: str, schema: str, msg: Any, ros1: bool) -> tuple[str, str, Any] | None:
+        if schema == profile.SCHEMA_COMPRESSED_IMAGE and topic == "/camera/top/compressed":
+            seen["n"] += 1
+            if seen["n"] - 1 == frame:
+                img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+                ok, jpeg = cv2.imencode(".jpg", cv2.resize(img, (img.shape[1] * 2, img.shape[0] * 2)))
+                assert ok
+                msg.data = jpeg.tobytes()
+        return base(ts, topic, schema, msg, ros1)
+
+    return transform
+
+
+@pytest.mark.parametrize("kind", ["ros1", "ros2-sqlite3"])
+def test_a_raw_image_over_the_pixel_limit_is_dropped_alone(kind: str, mcap_log: Path, tmp_path: Path) -> None:
+    bag = copy_mcap_to_bag(mcap_log, bag_path(tmp_path, "raw", kind), kind, transform=one_large_frame(20))
+    recipe = limits_recipe(tmp_path / "r.toml", max_image_pixels=48 * 64)
+    code, rep = ingest([bag], tmp_path / "ds", "--recipe", str(recipe))
+    (entry,) = rep["logs"]
+    assert code == 0 and entry["episodes"] == 2, rep
+    assert entry["counts"]["/camera/top/image_raw"]["oversized"] == 1
+    stamp = T0_NS + int(20 * S / 30)  # the factory stamps frame k at T0 + k/30 s
+    assert any(f"topic /camera/top/image_raw: frame stamped {stamp} ns declares 96x128 pixels, more than the limit "
+               f"of {48 * 64}" in w for w in entry["warnings"]), entry["warnings"]
+    counts = entry["counts"]["/camera/top/image_raw"]
+    assert counts["kept"] == counts["received"] - 1 and counts["corrupt"] == 0
