@@ -1,10 +1,11 @@
-"""Assemble finished parts into a LeRobot v3.0 dataset (contract 2), through lerobot's own metadata code.
+"""Assemble finished parts into a LeRobot v3.0 dataset (contract 2), as lerobot itself would write it.
 
 Frames go to data/chunk-XXX/file-XXX.parquet (one file per log) with the schema lerobot derives from
 the features; each log's camera videos are already encoded and become videos/<key>/chunk-XXX/file-XXX.mp4
-as they are; episode metadata, tasks and stats are written by lerobot's LeRobotDatasetMetadata so the
-result is what lerobot itself would write. Appending opens the existing metadata and continues its
-indices, files and stats.
+as they are; episode metadata, tasks, stats and info.json are written by lerobot_meta.DatasetMeta with
+the stats of flowpro_data.stats: the files lerobot 0.7.1's LeRobotDatasetMetadata writes, without
+importing lerobot (which loads torch, torchvision and ``datasets``: seconds of CPU the encoders need).
+Appending opens the existing metadata and continues its indices, files and stats.
 """
 
 from __future__ import annotations
@@ -13,21 +14,16 @@ import json
 import os
 import shutil
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from lerobot.configs.video import VideoEncoderConfig
-from lerobot.datasets.compute_stats import compute_episode_stats, get_feature_stats
-from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-from lerobot.datasets.feature_utils import get_hf_features_from_features
-from lerobot.datasets.io_utils import write_info
 
 from flowpro_data import __version__, profile
 from flowpro_data.errors import DatasetError
+from flowpro_data.ingest.lerobot_meta import DatasetMeta, data_schema, encoder_record
 from flowpro_data.ingest.record import AddedPart, PartRecord
 from flowpro_data.keys import (  # noqa: F401 (re-exported: the names of contract 2)
     ACTION,
@@ -45,6 +41,7 @@ from flowpro_data.keys import (  # noqa: F401 (re-exported: the names of contrac
     camera_key,
 )
 from flowpro_data.recipe import Recipe, VideoSettings
+from flowpro_data.stats import Stats, feature_stats, image_stats
 
 INTERVENTIONS_SCHEMA = pa.schema([
     ("intervention_index", pa.int64()),
@@ -68,26 +65,12 @@ INTERVENTIONS_SCHEMA = pa.schema([
 """meta/interventions.parquet: one row per intervention (contract 2; datasets/README.md)."""
 
 
-def image_stats(samples_rgb_chw: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-channel stats of sampled (N, 3, H, W) uint8 frames in [0, 1], shaped (3, 1, 1) as lerobot stores them."""
-    stats = get_feature_stats(samples_rgb_chw, axis=(0, 2, 3), keepdims=True)
-    return {k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in stats.items()}
-
-
-def part_image_stats(record: PartRecord, part_dir: Path) -> dict[tuple[int, str], dict[str, np.ndarray]]:
-    """image_stats of every (episode, camera) of a part, by (episode position, camera name), computed on one
-    thread per CPU: lerobot's stats (quantile histograms included) take ~0.4 s of CPU per episode and camera,
-    most of the assembly, and numpy releases the GIL inside them. Same function, same inputs: same values."""
-    keys = [(p, cam) for p in range(len(record.episodes)) for cam in record.cameras]
-    if not keys:
-        return {}
-
-    def one(key: tuple[int, Any]) -> dict[str, np.ndarray]:
-        p, cam = key
-        return image_stats(np.load(part_dir / cam.stats_samples[p]))
-
-    with ThreadPoolExecutor(max_workers=min(len(keys), len(os.sched_getaffinity(0)))) as pool:
-        return {(p, cam.name): st for (p, cam), st in zip(keys, pool.map(one, keys), strict=True)}
+def part_image_stats(record: PartRecord, part_dir: Path) -> dict[tuple[int, str], Stats]:
+    """image_stats of every (episode, camera) of a part's sampled frames, by (episode position, camera
+    name). With the exact uint8 shortcut of flowpro_data.stats this takes milliseconds per episode and
+    camera (lerobot's own histogram took ~0.4 s of CPU each)."""
+    return {(p, cam.name): image_stats(np.load(part_dir / cam.stats_samples[p]))
+            for p in range(len(record.episodes)) for cam in record.cameras}
 
 
 def dataset_features(record: PartRecord) -> dict[str, dict[str, Any]]:
@@ -123,12 +106,6 @@ def features_mismatch(existing: dict[str, dict[str, Any]], new: dict[str, dict[s
     return "; ".join(problems) or None
 
 
-def encoder_config(video: VideoSettings) -> VideoEncoderConfig:
-    """lerobot's record of the codec settings, stored as video.* in info.json."""
-    return VideoEncoderConfig(vcodec=video.codec, pix_fmt=video.pix_fmt, g=video.gop, crf=video.crf,
-                              preset=video.preset)
-
-
 class DatasetAssembler:
     """Builds (or extends) a dataset directory from parts; call add_part() per log, then finish()."""
 
@@ -137,15 +114,9 @@ class DatasetAssembler:
         self.root = root
         self.recipe = recipe
         self.video = video
-        features = dataset_features(first_record)
-        if append:
-            self.meta = LeRobotDatasetMetadata(repo_id, root=root)
-            self.features = self.meta.features
-        else:
-            self.meta = LeRobotDatasetMetadata.create(repo_id=repo_id, fps=recipe.fps, features=features,
-                                                      robot_type=recipe.robot_type, root=root, use_videos=True)
-            self.features = self.meta.features
-        self.hf_features = get_hf_features_from_features(self.features)
+        self.meta = self.open_metadata(root, repo_id, dataset_features(first_record), append)
+        self.features = self.meta.features
+        self.schema = self.frame_schema()
         self.next_data_file = len(list((root / DATA_DIR).glob(CHUNK_FILE_GLOB + ".parquet")))
         self.next_video_file = {k: len(list((root / VIDEO_DIR / k).glob(CHUNK_FILE_GLOB + ".mp4")))
                                 for k in self.meta.video_keys}
@@ -154,6 +125,33 @@ class DatasetAssembler:
         self.next_intervention = (int(self.interventions["intervention_index"].to_numpy().max()) + 1
                                   if self.interventions.num_rows else 0)
         self.new_episodes = 0
+
+    # --- the dataset's metadata and stats (a subclass in tests/ingest writes them through lerobot) ------
+    def open_metadata(self, root: Path, repo_id: str, features: dict[str, dict[str, Any]], append: bool
+                      ) -> DatasetMeta:
+        """The metadata to write into: the existing dataset's when appending, else a new one in ``root``.
+        ``repo_id`` names the dataset on the Hub; the files do not store it."""
+        if append:
+            return DatasetMeta.open(root)
+        return DatasetMeta.create(root, fps=self.recipe.fps, features=features, robot_type=self.recipe.robot_type)
+
+    def frame_schema(self) -> pa.Schema:
+        """The Arrow schema of the data files (from the dataset's features)."""
+        return data_schema(self.features)
+
+    def episode_stats(self, columns: dict[str, np.ndarray]) -> dict[str, Stats]:
+        """Stats of one episode's numeric columns."""
+        return {key: feature_stats(values) for key, values in columns.items()}
+
+    def image_stats(self, record: PartRecord, part_dir: Path) -> dict[tuple[int, str], Stats]:
+        """Stats of the sampled frames of every (episode position, camera name) of a part."""
+        return part_image_stats(record, part_dir)
+
+    def finish_metadata(self) -> None:
+        """Probe the new videos into info.json and write the metadata files."""
+        if self.new_episodes:
+            self.meta.set_video_info(encoder_record(self.video))
+        self.meta.finalize()
 
     # ------------------------------------------------------------------------------------------------
     def known_hashes(self) -> set[str]:
@@ -205,11 +203,10 @@ class DatasetAssembler:
         data_path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(self._table(columns), data_path, compression="snappy")
         video_files = self._place_videos(record, part_dir)
-        frame_stats = part_image_stats(record, part_dir)
+        frame_stats = self.image_stats(record, part_dir)
         for p, ep in enumerate(record.episodes):
             a, b = int(starts[p]), int(starts[p] + lengths[p])
-            ep_data = {k: v[a:b] for k, v in columns.items()}
-            stats = compute_episode_stats(ep_data, {k: self.features[k] for k in ep_data})
+            stats = self.episode_stats({k: v[a:b] for k, v in columns.items()})
             metadata: dict[str, Any] = {"data/chunk_index": data_chunk, "data/file_index": data_file,
                                         "dataset_from_index": first_index + a, "dataset_to_index": first_index + b}
             for cam in record.cameras:
@@ -231,20 +228,14 @@ class DatasetAssembler:
         return AddedPart(episodes=len(lengths), frames=n, interventions=len(ivid_map), first_episode=first_episode)
 
     def finish(self) -> None:
-        """Probe the videos into info.json, close lerobot's metadata writer, write our tables."""
-        self.meta.finalize()
-        if self.new_episodes and self.meta.video_keys:
-            cfg = encoder_config(self.video)
-            for key in self.meta.video_keys:
-                if not self.meta.features[key].get("info"):
-                    self.meta.update_video_info(key, video_encoder=cfg)
-            write_info(self.meta.info, self.root)
+        """Write the LeRobot metadata, then our own tables."""
+        self.finish_metadata()
         pq.write_table(self.interventions, self.root / INTERVENTIONS_PATH)
         (self.root / FLOWPRO_META_PATH).write_text(json.dumps(self.flowpro_meta, indent=1))
 
     # ------------------------------------------------------------------------------------------------
     def _table(self, columns: dict[str, np.ndarray]) -> pa.Table:
-        schema = self.hf_features.arrow_schema
+        schema = self.schema
         arrays = []
         for field in schema:
             values = columns[field.name]

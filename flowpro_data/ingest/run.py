@@ -13,10 +13,8 @@ import errno
 import fcntl
 import hashlib
 import json
-import logging
 import os
 import shutil
-import threading
 from collections.abc import Iterator
 from contextlib import closing
 from dataclasses import asdict, dataclass, field, replace
@@ -305,7 +303,6 @@ def _run_locked(cfg: IngestConfig, out: Path, stage: Path) -> IngestReport:
         shutil.rmtree(stage / "parts", ignore_errors=True)
         fp_path.write_text(fingerprint)
 
-    _import_writer_in_background()
     reports: list[LogReport] = []
     known: set[str] = set()
     if append and not cfg.force:
@@ -389,21 +386,10 @@ def resume_or_build(todo: list[PartJob], runner: PartRunner, opts: IngestOptions
     return results
 
 
-def _import_writer_in_background() -> None:
-    """Start importing the dataset writer (lerobot, torch: about 5 s of CPU) while the logs are read and
-    encoded, instead of after them: on 2 cores the encoders leave part of the machine idle, and the import
-    fills it. A failed import is ignored here: _assemble imports the module again and reports the error."""
-
-    def run() -> None:
-        with contextlib.suppress(Exception):
-            import flowpro_data.ingest.dataset_writer  # noqa: F401
-
-    threading.Thread(target=run, name="import-dataset-writer", daemon=True).start()
-
-
 def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path, PartRecord]], reports: list[LogReport],
               report: IngestReport, recipe: Recipe, video: VideoSettings, append: bool, cfg: IngestConfig) -> None:
-    # lerobot (and torch) load here, not at import: spawned workers re-import the CLI module
+    # the writer (pyarrow) loads here, not at import: spawned workers re-import the CLI module and need
+    # only part.py; the writer no longer imports lerobot or torch (lerobot_meta.py writes the metadata)
     from flowpro_data.ingest.dataset_writer import DatasetAssembler, prepare_append_copy
 
     build = stage / "dataset"
@@ -411,7 +397,6 @@ def _assemble(out: Path, stage: Path, ok_parts: list[tuple[int, Path, PartRecord
     (stage / "READY").unlink(missing_ok=True)
     if append:
         prepare_append_copy(out, build)
-    logging.getLogger("lerobot").setLevel(logging.WARNING)
     assembler = DatasetAssembler(build, repo_id=cfg.repo_id or f"flowpro/{out.name}", recipe=recipe, video=video,
                                  append=append, first_record=ok_parts[0][2])
     added_any = False
