@@ -400,8 +400,11 @@ def main(argv: list[str] | None = None) -> int:
     per_round_cpu = first[0]["cpu_s"] / a.tune_rounds
     calibrated = replace(CostModel(), round_step_s=max(per_round_cpu - 2 * a.tune_eval_episodes
                                                        * CostModel().eval_episode_s, 1.0) / a.round_steps)
-    print("      " + estimate_text(estimate(a, calibrated), f"one tuning round measured: {per_round_cpu:.0f} CPU-s"),
-          flush=True)
+    if per_round_cpu < 1.0:  # the first tuning run was already done (a resumed ablation): nothing was measured
+        print("      (resumed: the first tuning run had finished before, so the estimate above stands)", flush=True)
+    else:
+        measured = f"one tuning round measured: {per_round_cpu:.0f} CPU-s"
+        print("      " + estimate_text(estimate(a, calibrated), measured), flush=True)
     tune_res = first + launch([(k, c) for k, _, _, c in tune_cfgs[1:]])
     tuning: dict[str, dict[str, list[int]]] = {}
     for (_, m, st, _), r in zip(tune_cfgs, tune_res, strict=True):
