@@ -24,8 +24,9 @@ DEFAULT_TOLERANCE_S = 0.05
 DEFAULT_CHUNK_HORIZON = 30
 DEFAULT_RECIPE = "sim_bimanual"
 DEFAULT_MAX_CHUNK_BYTES = 256 * 2**20
-"""Largest MCAP chunk (decompressed) or record the ingest reads: 256 MiB, far above the 1-4 MiB chunks of
-the MCAP writers (rosbag2, foxglove, the mcap library) yet a bound on memory whatever a log declares."""
+"""Largest MCAP chunk (decompressed) or record, ROS 1 bag chunk (decompressed) or ROS 2 sqlite3 bag message the
+ingest reads: 256 MiB, far above the 1-4 MiB chunks of the MCAP writers (rosbag2, foxglove, the mcap library)
+and the 768 KiB default chunks of ROS 1 ``rosbag record``, yet a bound on memory whatever a log declares."""
 DEFAULT_MAX_IMAGE_PIXELS = 7680 * 4320
 """Largest camera image (width x height) the ingest decodes: 8K UHD, about 100 MB as BGR."""
 

@@ -253,6 +253,28 @@ def _ros1_chunk_records(data: bytes) -> dict[int, tuple[int, memoryview]]:
     return out
 
 
+class _Tally:
+    """Problems of one file: the first of each kind (per file or topic) is told in full, the others are counted
+    and summed up in one line at the end (a damaged bag may have one problem per message)."""
+
+    def __init__(self, warnings: list[str]) -> None:
+        self._warnings = warnings
+        self._counts: dict[tuple[str, str], int] = {}
+
+    def note(self, where: str, kind: str, first: str) -> None:
+        """Count a problem of ``kind`` at ``where`` ("file F" or "file F, topic T"); ``first`` tells it in full."""
+        n = self._counts.get((where, kind), 0) + 1
+        self._counts[(where, kind)] = n
+        if n == 1:
+            self._warnings.append(f"{where}: {first}")
+
+    def finish(self) -> None:
+        for (where, kind), n in self._counts.items():
+            if n > 1:
+                self._warnings.append(f"{where}: {n} {kind} in all")
+        self._counts.clear()
+
+
 @dataclass(frozen=True)
 class BagMessage:
     """One bag message in the shape the streams code reads from MCAP messages."""
@@ -322,6 +344,7 @@ class RosbagReader:
         each chunk checked against the limit before it is read, decompressed within its declared size."""
         path = Path(reader.path)
         by_id: dict[int, Connection] = {c.id: c for c in reader.connections}
+        tally = _Tally(self.problems.warnings)
         with open(path, "rb") as f:
             file_size = f.seek(0, 2)
             chunks: dict[int, _Ros1Chunk] = {}
@@ -356,11 +379,12 @@ class RosbagReader:
                 conn = by_id.get(found[0]) if found is not None else None
                 if found is None or conn is None:
                     self.problems.corrupt_records += 1
-                    self.problems.warnings.append(
-                        f"file {path}: the index points at no message at byte offset {entry.offset} of the chunk at "
-                        f"byte {entry.chunk_pos} (logged at {entry.time} ns); skipped it")
+                    tally.note(f"file {path}", "index entries that point at no message were skipped",
+                               f"the index points at no message at byte offset {entry.offset} of the chunk at byte "
+                               f"{entry.chunk_pos} (logged at {entry.time} ns); skipped it")
                     continue
                 yield conn, entry.time, found[1]
+        tally.finish()
 
     def _oversized_chunks(self, path: Path, reader: Any, oversized: list[tuple[Any, _Ros1Chunk]],
                           by_id: dict[int, Connection]) -> None:
@@ -409,33 +433,33 @@ class RosbagReader:
         rows = storage.dbconn.execute(
             "SELECT topic_id, timestamp, length(data), CASE WHEN length(data) <= ? THEN data END FROM messages "
             f"WHERE topic_id IN ({','.join('?' * len(ids))}) ORDER BY timestamp", [limit, *ids])
-        skipped: dict[str, int] = {}
+        tally = _Tally(self.problems.warnings)
         for topic_id, t_ns, length, data in rows:
+            where = f"file {path}, topic {clip(topic_of[topic_id])}"
+            if length is None or not isinstance(data, bytes | None):  # a NULL, text or number, not a blob
+                self.problems.corrupt_records += 1
+                tally.note(where, "corrupt messages were skipped", f"corrupt message logged at {t_ns} ns (its data is "
+                           f"{'NULL' if length is None else type(data).__name__}, not a blob); skipped it")
+                continue
             why = f"a message of {length} bytes" if data is None else None
-            if why is None and compression is not None:
+            if data is not None and compression is not None:
                 try:
-                    data = decompress_bounded(compression, bytes(data), limit)
+                    data = decompress_bounded(compression, data, limit)
                 except _CorruptError as exc:
                     self.problems.corrupt_records += 1
-                    self.problems.warnings.append(f"file {path}, topic {clip(topic_of[topic_id])}: corrupt message "
-                                                  f"logged at {t_ns} ns ({clip(exc)}); skipped it")
+                    tally.note(where, "corrupt messages were skipped",
+                               f"corrupt message logged at {t_ns} ns ({clip(exc)}); skipped it")
                     continue
                 if data is None:
                     why = f"a message that decompresses to more than {limit} bytes ({length} compressed)"
-            if why is not None:
-                topic = topic_of[topic_id]
-                skipped[topic] = skipped.get(topic, 0) + 1
+            if why is not None or data is None:
                 self.problems.oversized += 1
-                if skipped[topic] == 1:
-                    self.problems.warnings.append(
-                        f"file {path}, topic {clip(topic)}: skipped {why} logged at {t_ns} ns: more than the limit "
-                        f"of {limit} bytes (recipe limits.max_chunk_bytes); the rest was kept")
+                tally.note(where, f"messages larger than {limit} bytes were skipped",
+                           f"skipped {why} logged at {t_ns} ns: more than the limit of {limit} bytes (recipe "
+                           "limits.max_chunk_bytes); the rest was kept")
                 continue
             yield conn_of[topic_id], t_ns, data
-        for topic, n in skipped.items():
-            if n > 1:
-                self.problems.warnings.append(f"file {path}, topic {clip(topic)}: skipped {n} messages larger than "
-                                              f"{limit} bytes in all")
+        tally.finish()
 
     def topics(self) -> list[str]:
         """The bag's topics (known from its index before any pass)."""
@@ -490,8 +514,10 @@ def _open(source: LogSource) -> AnyReader:
     try:
         bag = AnyReader(paths, default_typestore=default)
         bag.open()
-    except (AnyReaderError, OSError, ValueError, KeyError) as exc:
-        text = str(exc)
+    except (AnyReaderError, OSError, ValueError, KeyError, struct.error, AssertionError) as exc:
+        # rosbags checks some fields of a ROS 1 index with assert and unpacks short reads with struct
+        text = f"a damaged {'index ' if ros1 else ''}record ({type(exc).__name__}: {clip(exc)})" if isinstance(
+            exc, struct.error | AssertionError) else clip(exc)
         hint = next((h for fmt, k, h in FORWARD if fmt in ("", source.format) and k in text.lower()),
                     "check the file with `rosbag info` / `ros2 bag info`, or convert it to MCAP "
                     "(`mcap convert` for ROS 1 bags, `ros2 bag convert` for ROS 2 bags)")

@@ -9,8 +9,10 @@ from __future__ import annotations
 import bz2
 import json
 import re
+import shutil
 import sqlite3
 import struct
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -22,15 +24,18 @@ import pytest
 import zstandard
 from bag_factories import copy_mcap_to_bag, raw_images
 from factories import T0_NS, LogSpec, write_log
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 from test_hostile import peak_rss_bytes
 
 from flowpro_data import profile
+from flowpro_data.errors import FlowproError
 from flowpro_data.ingest.cli import main as ingest_main
 from flowpro_data.ingest.rosbag_reader import RosbagReader
-from flowpro_data.ingest.source import discover_logs
+from flowpro_data.ingest.source import FORMAT_ROS1, FORMAT_ROS2_SQLITE3, LogSource, discover_logs
 
 S = 1_000_000_000
 BLOB_TOPIC = "/debug/blob"
@@ -169,23 +174,36 @@ def zstd_zeros(total: int, frame: int = 64 << 20) -> bytes:
     return zstandard.ZstdCompressor(level=1).compress(bytes(frame)) * (total // frame)
 
 
+def ros1_chunks(bag: Path) -> dict[int, tuple[int, int, int]]:
+    """Chunk position -> (position of its 4-byte ``size`` value, of its data,
+    the uncompressed size it declares), parsed after the ROS 1 bag format 2.0
+    (http://wiki.ros.org/Bags/Format/2.0), for every chunk the bag's index lists."""
+    with AnyReader([bag]) as reader:
+        (r1,) = reader.readers
+        positions = [info.pos for info in r1.chunk_infos]
+    raw = bag.read_bytes()
+    out = {}
+    for pos in positions:
+        (header_length,) = struct.unpack_from("<I", raw, pos)
+        at, size_at = pos + 4, -1
+        while at < pos + 4 + header_length:
+            (n,) = struct.unpack_from("<I", raw, at)
+            if raw[at + 4:at + 9] == b"size=":
+                size_at = at + 9
+            at += 4 + n
+        assert size_at > 0
+        out[pos] = (size_at, pos + 4 + header_length + 4, struct.unpack_from("<I", raw, size_at)[0])
+    return out
+
+
 def ros1_chunk_of(bag: Path, topic: str) -> tuple[int, int, int]:
-    """(position of the chunk record, of its 4-byte ``size`` value, of its data) of the one chunk that holds
-    ``topic``, parsed after the ROS 1 bag format 2.0 (http://wiki.ros.org/Bags/Format/2.0)."""
+    """(position of the chunk record, of its ``size`` value, of its data) of the one chunk that holds ``topic``."""
     with AnyReader([bag]) as reader:
         (r1,) = reader.readers
         (conn,) = [c for c in r1.connections if c.topic == topic]
         (pos,) = [info.pos for info in r1.chunk_infos if conn.id in info.connection_counts]
-    raw = bag.read_bytes()
-    (header_length,) = struct.unpack_from("<I", raw, pos)
-    at, size_at = pos + 4, -1
-    while at < pos + 4 + header_length:
-        (n,) = struct.unpack_from("<I", raw, at)
-        if raw[at + 4:at + 9] == b"size=":
-            size_at = at + 9
-        at += 4 + n
-    assert size_at > 0
-    return pos, size_at, pos + 4 + header_length + 4
+    size_at, data_at, _ = ros1_chunks(bag)[pos]
+    return pos, size_at, data_at
 
 
 def patch_ros1_chunk(bag: Path, out: Path, topic: str, data: bytes, size: int) -> int:
@@ -330,3 +348,123 @@ def test_a_raw_image_over_the_pixel_limit_is_dropped_alone(kind: str, mcap_log: 
                f"of {48 * 64}" in w for w in entry["warnings"]), entry["warnings"]
     counts = entry["counts"]["/camera/top/image_raw"]
     assert counts["kept"] == counts["received"] - 1 and counts["corrupt"] == 0
+
+
+# ------------------------------------------------------------------ fuzz: damaged bags are read or refused
+
+FUZZ_KINDS = {"ros1": ("ros1", {}), "ros1-bz2": ("ros1", {"ros1_compression": "bz2"}),
+              "ros1-lz4": ("ros1", {"ros1_compression": "lz4"}),
+              "ros2": ("ros2-sqlite3", {}), "ros2-zstd": ("ros2-sqlite3", {"message_compression": True})}
+
+
+@pytest.fixture(scope="module")
+def fuzz_bags(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("fuzz")
+    log = d / "small.mcap"
+    write_log(log, LogSpec(episodes=1, cameras=("top",), size=(32, 32)), seed=1)
+    return {name: copy_mcap_to_bag(log, bag_path(d, name, kind), kind, chunk_bytes=8192, **options)
+            for name, (kind, options) in FUZZ_KINDS.items()}
+
+
+def read_all(path: Path, fmt: str, limit: int = LIMIT) -> tuple[list[tuple[str, int, bytes]], Any] | None:
+    """Every message and the read problems of two passes (which must agree); None when the bag is refused
+    with a FlowproError (nothing else may escape)."""
+    try:
+        reader = RosbagReader(LogSource(str(path), (path,) if fmt == FORMAT_ROS1 else tuple(path.glob("*.db3")),
+                                        fmt), limit)
+    except FlowproError:
+        return None
+    passes = []
+    for _ in range(2):
+        passes.append(([(i.topic, m.log_time, m.data) for i, m in reader.messages()], reader.problems))
+    assert passes[0] == passes[1]
+    reader.close()
+    return passes[0]
+
+
+mutation = st.tuples(st.floats(0, 1, allow_nan=False), st.binary(min_size=1, max_size=8))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(name=st.sampled_from(sorted(FUZZ_KINDS)), mutations=st.lists(mutation, min_size=1, max_size=4),
+       cut=st.one_of(st.none(), st.floats(0.0, 1.0)))
+def test_mutated_bags_are_read_or_refused_with_a_message(fuzz_bags: dict[str, Path], name: str,
+                                                         mutations: list[tuple[float, bytes]],
+                                                         cut: float | None) -> None:
+    bag = fuzz_bags[name]
+    with tempfile.TemporaryDirectory() as tmp:
+        if bag.is_file():
+            target = copy = Path(tmp) / bag.name
+            shutil.copy(bag, copy)
+        else:
+            copy = Path(tmp) / bag.name
+            shutil.copytree(bag, copy)
+            (target,) = copy.glob("*.db3")
+        data = bytearray(target.read_bytes())
+        for where, patch in mutations:
+            at = int(where * (len(data) - 1))
+            data[at:at + len(patch)] = patch
+        if cut is not None:
+            data = data[:int(cut * len(data))]
+        target.write_bytes(bytes(data))
+        read_all(copy, FORMAT_ROS1 if bag.is_file() else FORMAT_ROS2_SQLITE3)
+
+
+chunk_size = st.one_of(st.integers(0, 64), st.integers(0, 2 * LIMIT), st.sampled_from([LIMIT, LIMIT + 1,
+                                                                                        (1 << 32) - 1]))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(name=st.sampled_from(["ros1", "ros1-bz2", "ros1-lz4"]),
+       edits=st.lists(st.tuples(st.integers(0, 1000), chunk_size), min_size=1, max_size=4))
+def test_declared_chunk_sizes_are_never_trusted(fuzz_bags: dict[str, Path], name: str,
+                                                edits: list[tuple[int, int]]) -> None:
+    """A chunk that declares more than the limit is skipped unread; one that declares another size under it is
+    corrupt (it decompresses to more or less); every other chunk is read as before."""
+    bag = fuzz_bags[name]
+    chunks = ros1_chunks(bag)
+    positions = sorted(chunks)
+    declared = {positions[k % len(positions)]: size for k, size in edits}
+    raw = bytearray(bag.read_bytes())
+    for pos, size in declared.items():
+        struct.pack_into("<I", raw, chunks[pos][0], size)
+    with tempfile.TemporaryDirectory() as tmp:
+        copy = Path(tmp) / bag.name
+        copy.write_bytes(bytes(raw))
+        got = read_all(copy, FORMAT_ROS1)
+    assert got is not None  # the index is intact: rosbags opens the bag
+    expected = read_all(bag, FORMAT_ROS1)
+    assert expected is not None
+    messages, problems = got
+    over = {p for p, size in declared.items() if size > LIMIT}
+    wrong = {p for p, size in declared.items() if size <= LIMIT and size != chunks[p][2]}
+    assert (problems.oversized, problems.corrupt_chunks, problems.corrupt_records) == (len(over), len(wrong), 0)
+    lost = over | wrong
+    with AnyReader([bag]) as reader:
+        (r1,) = reader.readers
+        kept_times = sorted(e.time for c in r1.connections for e in r1.indexes[c.id] if e.chunk_pos not in lost)
+    assert [t for _, t, _ in messages] == kept_times
+    assert set(messages) <= set(expected[0])
+
+
+def test_rows_that_hold_no_blob_are_skipped_alone_and_counted(fuzz_bags: dict[str, Path], tmp_path: Path) -> None:
+    bag = fuzz_bags["ros2"]
+    copy = tmp_path / bag.name
+    shutil.copytree(bag, copy)
+    (db3,) = copy.glob("*.db3")
+    with sqlite3.connect(db3) as db:
+        ids = [row[0] for row in db.execute("SELECT messages.id FROM messages JOIN topics ON topic_id = topics.id "
+                                            "WHERE name = '/joint_states' ORDER BY timestamp LIMIT 5")]
+        (first_ns,) = db.execute("SELECT timestamp FROM messages WHERE id = ?", (ids[0],)).fetchone()
+        db.executemany("UPDATE messages SET data = 'not a blob' WHERE id = ?", [(i,) for i in ids])
+    db.close()
+    expected = read_all(bag, FORMAT_ROS2_SQLITE3)
+    got = read_all(copy, FORMAT_ROS2_SQLITE3)
+    assert expected is not None and got is not None
+    messages, problems = got
+    assert len(messages) == len(expected[0]) - 5 and set(messages) <= set(expected[0])
+    assert problems.corrupt_records == 5 and problems.recovered
+    assert problems.warnings == [
+        f"file {db3}, topic /joint_states: corrupt message logged at {first_ns} ns (its data is str, not a blob); "
+        "skipped it",
+        f"file {db3}, topic /joint_states: 5 corrupt messages were skipped in all"]
