@@ -60,8 +60,9 @@ def feature_stats(values: np.ndarray) -> Stats:
 
 def image_stats(samples_chw: np.ndarray, scale: float = 255.0) -> Stats:
     """Per-channel stats of sampled (N, C, H, W) frames divided by ``scale`` (lerobot stores RGB in
-    [0, 1]), shaped (C, 1, 1); count is N, the number of sampled frames. uint8 frames take the exact
-    bincount shortcut; other dtypes the general path."""
+    [0, 1]), shaped (C, 1, 1); count is N, the number of sampled frames (lerobot's episode stats then
+    replace it by the episode's length, as the dataset writer does). uint8 frames take the exact bincount
+    shortcut; other dtypes the general path."""
     n, channels, height, width = samples_chw.shape
     pixels = n * height * width
     if samples_chw.dtype == np.uint8 and pixels >= 2 and pixels * 255**2 < _EXACT_SUM_LIMIT:

@@ -216,7 +216,9 @@ class DatasetAssembler:
                 metadata[f"videos/{key}/file_index"] = file
                 metadata[f"videos/{key}/from_timestamp"] = a / fps
                 metadata[f"videos/{key}/to_timestamp"] = b / fps
-                stats[key] = frame_stats[p, cam.name]
+                # lerobot counts every frame of the episode, not the sampled ones, so that aggregating
+                # weights each episode's image estimate by its length (compute_episode_stats, 0.7.1)
+                stats[key] = {**frame_stats[p, cam.name], "count": np.array([int(lengths[p])])}
             self.meta.save_episode(first_episode + p, int(lengths[p]), [ep.task], stats, metadata)
         self._add_interventions(record, ivid_map, first_episode)
         self.new_episodes += len(lengths)

@@ -188,6 +188,25 @@ def test_lerobot_loads_the_appended_dataset(ingested: tuple[Path, Path]) -> None
     assert ds.meta.stats["observation.images.top"]["mean"].shape == (3, 1, 1)
 
 
+def test_image_stats_count_every_frame_of_the_episode(tmp_path: Path) -> None:
+    """As lerobot's compute_episode_stats does: an episode's image count is its length, not the number of
+    frames sampled for the estimate (lerobot samples fewer than all from 100 frames on), so the dataset's
+    image mean weights episodes by length."""
+    from flowpro_data.ingest.run import IngestConfig, run_ingest
+    from flowpro_data.recipe import load_recipe
+    from flowpro_data.sim.session import SimConfig, record_session
+
+    recipe = load_recipe("sim_bimanual")
+    record_session(tmp_path / "s.mcap", SimConfig(seed=3, episodes=1, mode="expert", cameras=("top",),
+                                                  resolution=(48, 64), recipe=recipe))
+    assert run_ingest(IngestConfig(inputs=(str(tmp_path / "s.mcap"),), out=tmp_path / "ds", recipe=recipe)
+                      ).exit_code == 0
+    episodes = pq.read_table(tmp_path / "ds" / "meta/episodes/chunk-000/file-000.parquet").to_pydict()
+    lengths = episodes["length"]
+    assert min(lengths) > 150  # long enough that the estimate samples fewer frames than the episode has
+    assert [c[0] for c in episodes["stats/observation.images.top/count"]] == lengths
+
+
 def test_an_ingest_imports_neither_torch_nor_lerobot(ingested: tuple[Path, Path], tmp_path: Path) -> None:
     """A fresh interpreter runs a whole ingest and an --append; then none of the heavy modules is loaded."""
     log = tmp_path / "c.mcap"
