@@ -14,6 +14,8 @@ from typing import Any
 
 import cv2
 import numpy as np
+from mcap.reader import make_reader
+from mcap.writer import Writer
 
 from flowpro_data.recipe import load_recipe
 from flowpro_data.recorder import Recorder
@@ -134,3 +136,41 @@ def write_log(path: Path, spec: LogSpec | None = None, seed: int = 0) -> LogTrut
             rec.image(kind, t, data, stamp_ns=t - 1_000_000)
     rec.close()
     return truth
+
+
+def cut_payload(data: bytes) -> bytes:
+    """A message payload that no decoder reads: its first 12 bytes (CDR: the encapsulation header and the
+    header stamp; ROS 1: seq and stamp; JSON: text cut short), so the next field's length is missing."""
+    return data[:12]
+
+
+def garble_messages(src: Path, out: Path, garbled: set[tuple[str, int]]) -> Path:
+    """A copy of the MCAP log ``src`` whose messages (topic, log time) in ``garbled`` carry ``cut_payload`` of
+    their data; channels, schemas, metadata and every other message are copied as they are."""
+    with open(src, "rb") as f, open(out, "wb") as g:
+        reader = make_reader(f)
+        header = reader.get_header()
+        writer = Writer(g)
+        writer.start(profile=header.profile, library=header.library)
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema is not None and schema.id not in schema_ids:
+                schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channel_ids:
+                channel_ids[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schema_ids[schema.id] if schema is not None else 0,
+                    dict(channel.metadata))
+            data = cut_payload(message.data) if (channel.topic, message.log_time) in garbled else message.data
+            writer.add_message(channel_ids[channel.id], log_time=message.log_time, data=data,
+                               publish_time=message.publish_time, sequence=message.sequence)
+        for record in reader.iter_metadata():
+            writer.add_metadata(record.name, dict(record.metadata))
+        writer.finish()
+    return out
+
+
+def message_log_times(log: Path, topic: str) -> list[int]:
+    """The log times of the MCAP log's messages on ``topic``, in file order."""
+    with open(log, "rb") as f:
+        return [m.log_time for _s, _c, m in make_reader(f).iter_messages(topics=[topic], log_time_order=False)]

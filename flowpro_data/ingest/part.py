@@ -13,7 +13,7 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -37,6 +37,7 @@ from flowpro_data.ingest.streams import (
     cdr_image_payload,
     collect_streams,
     frame_payload,
+    note_undecodable,
 )
 from flowpro_data.ingest.video import CameraEncoder, CameraJob, writing
 from flowpro_data.ingest.video_remux import DecodeCamera, RemuxCamera, video_camera
@@ -100,8 +101,9 @@ def build_part(source: LogSource, sha256: str, part_dir: Path, opts: IngestOptio
                        path=source.name)
     _check_camera_sizes(streams, opts.video, source.name)
     cameras = _encode_videos(reader, streams, pieces, part_dir, opts, warnings)
+    recovered = reader.problems.recovered or any(streams.undecodable.values())  # messages were lost
     record = _save(part_dir, source, sha256, pieces, interventions, cameras, streams, warnings, errors,
-                   reader.problems.recovered, time.perf_counter() - t0)
+                   recovered, time.perf_counter() - t0)
     return record
 
 
@@ -246,7 +248,7 @@ def _encode_videos(reader: LogMessages, streams: LogStreams, pieces: list[_Piece
             seen[info.topic] = ordinal + 1
             enc = encoders[name]
             if enc.wants(ordinal):
-                enc.put(ordinal, _camera_payload(info, msg.data, decoders, reader.source.name))
+                enc.put(ordinal, _pass2_payload(info, msg, ordinal, decoders, streams, reader.source.name, warnings))
     except BaseException as exc:  # stop every encoder before raising (a failed one raises from put)
         error = exc
     for enc in encoders.values():
@@ -266,6 +268,27 @@ def _encode_videos(reader: LogMessages, streams: LogStreams, pieces: list[_Piece
         out.append(PartCamera(name=name, file=job.path.name, height=job.height, width=job.width,
                               frames=job.frames_written, stats_samples=tuple(job.stats_files)))
     return out
+
+
+def _pass2_payload(info: ChannelInfo, msg: Any, ordinal: int, decoders: MessageDecoders, streams: LogStreams,
+                   path: str, warnings: list[str]) -> bytes | np.ndarray:
+    """The camera payload of message ``ordinal`` for pass 2; b"" (a frame that failed, which the camera
+    replaces by the previous one and counts) for a message that does not decode. One that pass 1 found
+    undecodable is not decoded again (it was counted then); one that fails only now is counted as pass 1
+    counts it (corrupt, no longer kept; the log is partial)."""
+    lost = streams.undecodable.get(info.topic, set())
+    if ordinal in lost:
+        return b""
+    try:
+        return _camera_payload(info, msg.data, decoders, path)
+    except FlowproError:
+        raise
+    except Exception as exc:  # what a decoder says of a damaged payload (see streams.note_undecodable)
+        c = streams.counts[info.topic]
+        if any(ordinal in cam.ordinal for cam in streams.cameras if cam.topic == info.topic):
+            c.kept -= 1  # pass 1 kept it (a video camera also decodes packets that pass 1 dropped)
+        note_undecodable(streams.undecodable, info.topic, ordinal, msg.log_time, exc, c, path, warnings)
+        return b""
 
 
 def _camera_payload(info: ChannelInfo, data: bytes, decoders: MessageDecoders, path: str) -> bytes | np.ndarray:

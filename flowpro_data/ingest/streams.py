@@ -2,7 +2,9 @@
 
 Image payloads are not kept (only their sensor times and ordinals), so memory stays proportional
 to the joint streams, not to the video. Messages whose sensor time does not advance are dropped and
-counted (duplicate or non-monotonic timestamps), as are joint states holding NaN or inf.
+counted (duplicate or non-monotonic timestamps), as are joint states holding NaN or inf. A message whose
+payload does not decode (a damaged log) is dropped alone and counted as corrupt: the first on each topic
+is told with its log time and the decoder's error, the log is then ingested as partial.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import cv2
 import numpy as np
 
 from flowpro_data import profile
-from flowpro_data.errors import JointNameError, MissingTopicError, SchemaError, clip
+from flowpro_data.errors import FlowproError, JointNameError, MissingTopicError, SchemaError, clip
 from flowpro_data.ingest.compressed_video import VIDEO_FORMATS, VIDEO_SCHEMAS, PacketDecoder, is_keyframe
 from flowpro_data.ingest.reader import ChannelInfo
 from flowpro_data.ingest.source import LogMessages, MessageDecoders
@@ -111,6 +113,9 @@ class LogStreams:
     warnings: list[str] = field(default_factory=list)
     t_first_ns: int = 0
     t_last_ns: int = 0
+    undecodable: dict[str, set[int]] = field(default_factory=dict)
+    """Topic -> ordinals (among the topic's messages, in file order) of the messages whose payload did not
+    decode; they count as corrupt in ``counts``, pass 2 does not decode them again, and the log is partial."""
 
 
 def sensor_time_ns(msg: Any, log_time_ns: int) -> int:
@@ -353,6 +358,7 @@ def collect_streams(reader: LogMessages, recipe: Recipe) -> LogStreams:
     events: list[RawEvent] = []
     warnings: list[str] = []
     skipped: set[str] = set()
+    undecodable: dict[str, set[int]] = {}
     t_first, t_last = None, None
     for info, msg in reader.messages():
         topic = info.topic
@@ -361,11 +367,22 @@ def collect_streams(reader: LogMessages, recipe: Recipe) -> LogStreams:
         if topic in joints:
             c = counts.setdefault(topic, TopicCounts())
             c.received += 1
-            _add_joint_state(joints[topic], decoders, info, msg, c, path)
+            try:
+                _add_joint_state(joints[topic], decoders, info, msg, c, path)
+            except FlowproError:
+                raise
+            except Exception as exc:  # the payload does not decode: this message alone is lost
+                note_undecodable(undecodable, topic, c.received - 1, msg.log_time, exc, c, path, warnings)
         elif topic == recipe.topics.events:
             c = counts.setdefault(topic, TopicCounts())
             c.received += 1
-            events.append(_event(info, msg, decoders))
+            try:
+                events.append(_event(info, msg, decoders))
+            except FlowproError:
+                raise
+            except Exception as exc:
+                note_undecodable(undecodable, topic, c.received - 1, msg.log_time, exc, c, path, warnings)
+                continue
             c.kept += 1
         elif topic not in skipped:
             name = cam_by_topic.get(topic) if cam_by_topic is not None else inferred_camera_name(topic)
@@ -386,6 +403,10 @@ def collect_streams(reader: LogMessages, recipe: Recipe) -> LogStreams:
                 skipped.add(topic)  # an inferred camera the ingest cannot use: say so and go on
                 del cams[topic]
                 warnings.append(f"{exc}; camera {name!r} skipped")
+            except FlowproError:
+                raise
+            except Exception as exc:
+                note_undecodable(undecodable, topic, c.received - 1, msg.log_time, exc, c, path, warnings)
     warnings = reader.problems.warnings + warnings
     topics = reader.topics()
     try:
@@ -430,7 +451,22 @@ def collect_streams(reader: LogMessages, recipe: Recipe) -> LogStreams:
     return LogStreams(state=state, action=action, cameras=cameras, environment=environment, events=events,
                       topics=topics,
                       metadata=reader.metadata, counts=counts, warnings=warnings,
-                      t_first_ns=int(t_first or 0), t_last_ns=int(t_last or 0))
+                      t_first_ns=int(t_first or 0), t_last_ns=int(t_last or 0), undecodable=undecodable)
+
+
+def note_undecodable(undecodable: dict[str, set[int]], topic: str, ordinal: int, log_time_ns: int, exc: Exception,
+                     c: TopicCounts, path: str, warnings: list[str]) -> None:
+    """Count message ``ordinal`` of ``topic`` as corrupt: its payload did not decode. Decoders (mcap_ros2,
+    rosbags, json) raise many types for a damaged payload (struct.error, SerdeError, UnicodeDecodeError,
+    ValueError...), and the fields of a JSON message may have any type, so the callers count any error that
+    is not a FlowproError; the first on each topic is told in full, the others are in the topic's corrupt count
+    (told at the end of pass 1)."""
+    c.corrupt += 1
+    seen = undecodable.setdefault(topic, set())
+    seen.add(ordinal)
+    if len(seen) == 1:
+        warnings.append(f"file {path}, topic {topic}: the message logged at {log_time_ns} ns does not decode "
+                        f"({type(exc).__name__}: {clip(exc)}); dropped it, the rest was kept")  # clip: may quote data
 
 
 def _advance(last_t: int, t: int, c: TopicCounts) -> bool:
@@ -452,6 +488,8 @@ def _add_joint_state(acc: _JointAcc, decoders: MessageDecoders, info: ChannelInf
         c.corrupt += 1
         return
     names = tuple(str(n) for n in names)
+    q = [float(x) for x in position]  # before the accumulator changes: a field of the wrong type raises here
+    t = sensor_time_ns(decoded, msg.log_time)
     if acc.names is None:
         acc.names = names
     elif names != acc.names:
@@ -459,9 +497,7 @@ def _add_joint_state(acc: _JointAcc, decoders: MessageDecoders, info: ChannelInf
             raise JointNameError(f"joint names changed mid-log from {clip(list(acc.names))} to "
                                  f"{clip(list(names))}", path=path, topic=acc.topic)
         order = {n: i for i, n in enumerate(names)}
-        position = [position[order[n]] for n in acc.names]
-    t = sensor_time_ns(decoded, msg.log_time)
-    q = [float(x) for x in position]
+        q = [q[order[n]] for n in acc.names]
     if not np.all(np.isfinite(q)):
         c.non_finite += 1
         return

@@ -134,6 +134,11 @@ class DecodeCamera:
         return self._first <= ordinal <= self._last  # every packet: the frames depend on each other
 
     def put(self, ordinal: int, data: bytes | np.ndarray) -> None:
+        """Decode one packet; an empty one (a message without data, or one that did not decode) is left out:
+        FFmpeg takes an empty packet for the end of the stream and would decode nothing after it. Its frame,
+        if needed, goes on as a failed one (see _forward)."""
+        if len(data) == 0:
+            return
         self._forward(self._decoder.decode(ordinal, bytes(data)))
 
     def finish(self) -> None:

@@ -18,6 +18,7 @@ from typing import Any
 import av
 import cv2
 import numpy as np
+from factories import cut_payload
 from mcap.reader import make_reader
 from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic
@@ -63,12 +64,14 @@ ROS1_COMPRESSION = {"bz2": Writer1.CompressionFormat.BZ2, "lz4": Writer1.Compres
 def copy_mcap_to_bag(mcap_path: Path, out: Path, kind: str, *, custom_data: dict[str, str] | None = None,
                      transform: Transform | None = None, compressed: bool = False,
                      ros1_compression: str | None = None, chunk_bytes: int | None = None,
-                     message_compression: bool = False, blobs: Sequence[tuple[int, str, str]] = ()) -> Path:
+                     message_compression: bool = False, blobs: Sequence[tuple[int, str, str]] = (),
+                     garbled: set[tuple[str, int]] = frozenset()) -> Path:
     """Write ``out`` (a .bag file for kind "ros1", a bag directory for "ros2-sqlite3" or "ros2-mcap") with the
     log's messages; ``compressed``: rosbag2's file compression (zstd), ``message_compression``: rosbag2's
     per-message compression (zstd); ``ros1_compression`` ("bz2", "lz4") and ``chunk_bytes`` (the writer's
     chunk threshold) for ROS 1 chunks. ``blobs``: extra std_msgs/String messages (log time, topic, text)
-    written at their log time, in a ROS 1 bag each in a chunk of its own."""
+    written at their log time, in a ROS 1 bag each in a chunk of its own. ``garbled``: the messages (topic, log
+    time) written as ``cut_payload`` of their serialised data, which no decoder reads."""
     ros1 = kind == "ros1"
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     factory = DecoderFactory()
@@ -122,6 +125,8 @@ def copy_mcap_to_bag(mcap_path: Path, out: Path, kind: str, *, custom_data: dict
                 if conn_key not in connections:
                     connections[conn_key] = writer.add_connection(topic, typename, typestore=ts)
                 data = ts.serialize_ros1(obj, typename) if ros1 else ts.serialize_cdr(obj, typename)
+                if (topic, message.log_time) in garbled:
+                    data = cut_payload(bytes(data))
                 writer.write(connections[conn_key], message.log_time, bytes(data))
             write_blobs(2**63)
     return out

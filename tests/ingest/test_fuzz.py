@@ -72,7 +72,8 @@ def test_mutated_bytes_only_raise_flowpro_errors(base_log: bytes, mutations: lis
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "m.mcap"
         log.write_bytes(bytes(data))
-        check_ingest(log, Path(tmp))
+        report = check_ingest(log, Path(tmp))
+        assert unexpected(report) == []  # a message that does not decode is dropped alone
 
 
 event_edit = st.tuples(st.sampled_from(["drop", "retype", "reid", "move", "to_ns"]), st.integers(0, 50),

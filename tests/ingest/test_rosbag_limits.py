@@ -7,6 +7,7 @@ patched into them, and the memory checks read the ingest child's own peak RSS (V
 from __future__ import annotations
 
 import bz2
+import contextlib
 import json
 import re
 import shutil
@@ -35,6 +36,7 @@ from flowpro_data import profile
 from flowpro_data.errors import FlowproError
 from flowpro_data.ingest.cli import main as ingest_main
 from flowpro_data.ingest.rosbag_reader import RosbagReader
+from flowpro_data.ingest.run import IngestConfig, run_ingest
 from flowpro_data.ingest.source import FORMAT_ROS1, FORMAT_ROS2_SQLITE3, LogSource, discover_logs
 
 S = 1_000_000_000
@@ -391,6 +393,8 @@ mutation = st.tuples(st.floats(0, 1, allow_nan=False), st.binary(min_size=1, max
 def test_mutated_bags_are_read_or_refused_with_a_message(fuzz_bags: dict[str, Path], name: str,
                                                          mutations: list[tuple[float, bytes]],
                                                          cut: float | None) -> None:
+    """The reader reads a damaged bag or refuses it with a FlowproError; the ingest of it never rejects the bag
+    for content it did not expect ("unreadable content": a message that does not decode is dropped alone)."""
     bag = fuzz_bags[name]
     with tempfile.TemporaryDirectory() as tmp:
         if bag.is_file():
@@ -408,6 +412,11 @@ def test_mutated_bags_are_read_or_refused_with_a_message(fuzz_bags: dict[str, Pa
             data = data[:int(cut * len(data))]
         target.write_bytes(bytes(data))
         read_all(copy, FORMAT_ROS1 if bag.is_file() else FORMAT_ROS2_SQLITE3)
+        report = None
+        with contextlib.suppress(FlowproError):  # e.g. an index that rosbags cannot open: refused by name
+            report = run_ingest(IngestConfig(inputs=(str(copy),), out=Path(tmp) / "ds", codec="h264"))
+        if report is not None:
+            assert not [e for r in report.logs for e in r.errors if "unreadable content" in e], report.logs
 
 
 chunk_size = st.one_of(st.integers(0, 64), st.integers(0, 2 * LIMIT), st.sampled_from([LIMIT, LIMIT + 1,
