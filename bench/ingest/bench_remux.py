@@ -24,17 +24,18 @@ import shutil
 import sys
 from fractions import Fraction
 from pathlib import Path
+from typing import Any
 
 import av
 import cv2
 import numpy as np
 from mcap.reader import make_reader
-from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
 from flowpro_data import profile
 from flowpro_data.ingest.compressed_video import PacketDecoder
+from flowpro_data.log_rewrite import RewrittenMessage, rewrite_images
 from flowpro_data.sim.session import SimConfig, record_session
 
 from ..measure import results_header, run_measured
@@ -55,51 +56,33 @@ def to_video_log(src: Path, dst: Path, fps: int = 30) -> dict:
     """Copy ``src`` with every CompressedImage channel as an H.264 CompressedVideo channel (see module doc)."""
     starts = episode_starts_ns(src)
     encode_msg = serialize_dynamic(VIDEO_TYPE, VIDEO_MSGDEF)[VIDEO_TYPE]
-    factory = DecoderFactory()
     encoders: dict[str, av.codec.context.CodecContext] = {}
     pending: dict[str, list[int]] = {}
     counts: dict[str, int] = {}
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        writer = McapWriter(g)
-        writer.start(profile=profile.PROFILE)
-        schema_ids: dict[str, int] = {}
-        channel_ids: dict[str, int] = {}
-        decoders: dict[int, object] = {}
-        for schema, channel, message in make_reader(f).iter_messages(log_time_order=True):
-            video = schema is not None and schema.name == profile.SCHEMA_COMPRESSED_IMAGE
-            name, fmt, text = ((VIDEO_TYPE, "ros2msg", VIDEO_MSGDEF.encode()) if video
-                               else (schema.name, schema.encoding, schema.data))
-            if name not in schema_ids:
-                schema_ids[name] = writer.register_schema(name, fmt, text)
-            topic = channel.topic.replace("/compressed", "/video") if video else channel.topic
-            if topic not in channel_ids:
-                channel_ids[topic] = writer.register_channel(topic, channel.message_encoding, schema_ids[name])
-            data = message.data
-            if video:
-                if channel.id not in decoders:
-                    decoders[channel.id] = factory.decoder_for("cdr", schema)
-                msg = decoders[channel.id](message.data)  # type: ignore[operator]
-                img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
-                if topic not in encoders:
-                    ctx = av.CodecContext.create("libx264", "w")
-                    ctx.width, ctx.height, ctx.pix_fmt = img.shape[1], img.shape[0], "yuv420p"
-                    ctx.time_base = Fraction(1, fps)
-                    ctx.options = {"bf": "0", "tune": "zerolatency", "preset": "veryfast", "crf": "23",
-                                   "forced-idr": "1", "x264-params": f"keyint={fps}:min-keyint=1:scenecut=0"}
-                    encoders[topic], pending[topic], counts[topic] = ctx, list(starts), 0
-                stamp = profile.stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
-                frame = av.VideoFrame.from_ndarray(img, format="bgr24")
-                frame.pts = counts[topic]
-                if pending[topic] and stamp >= pending[topic][0] - 500_000_000 // fps:
-                    frame.pict_type = av.video.frame.PictureType.I  # the episode's first frame: a keyframe
-                    pending[topic].pop(0)
-                counts[topic] += 1
-                (packet,) = encoders[topic].encode(frame)
-                data = encode_msg({"timestamp": {"sec": msg.header.stamp.sec, "nanosec": msg.header.stamp.nanosec},
-                                   "frame_id": msg.header.frame_id, "data": bytes(packet), "format": "h264"})
-            writer.add_message(channel_ids[topic], log_time=message.log_time, publish_time=message.publish_time,
-                               data=data, sequence=message.sequence)
-        writer.finish()
+
+    def to_video(topic: str, msg: Any) -> RewrittenMessage:
+        topic = topic.replace("/compressed", "/video")
+        img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+        if topic not in encoders:
+            ctx = av.CodecContext.create("libx264", "w")
+            ctx.width, ctx.height, ctx.pix_fmt = img.shape[1], img.shape[0], "yuv420p"
+            ctx.time_base = Fraction(1, fps)
+            ctx.options = {"bf": "0", "tune": "zerolatency", "preset": "veryfast", "crf": "23",
+                           "forced-idr": "1", "x264-params": f"keyint={fps}:min-keyint=1:scenecut=0"}
+            encoders[topic], pending[topic], counts[topic] = ctx, list(starts), 0
+        stamp = profile.stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
+        frame = av.VideoFrame.from_ndarray(img, format="bgr24")
+        frame.pts = counts[topic]
+        if pending[topic] and stamp >= pending[topic][0] - 500_000_000 // fps:
+            frame.pict_type = av.video.frame.PictureType.I  # the episode's first frame: a keyframe
+            pending[topic].pop(0)
+        counts[topic] += 1
+        (packet,) = encoders[topic].encode(frame)
+        data = encode_msg({"timestamp": {"sec": msg.header.stamp.sec, "nanosec": msg.header.stamp.nanosec},
+                           "frame_id": msg.header.frame_id, "data": bytes(packet), "format": "h264"})
+        return RewrittenMessage(topic, VIDEO_TYPE, "ros2msg", VIDEO_MSGDEF.encode(), data)
+
+    rewrite_images(src, dst, to_video, log_time_order=True)
     return {"camera_frames": sum(counts.values()), "cameras": len(counts)}
 
 

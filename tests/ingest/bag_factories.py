@@ -20,7 +20,6 @@ import cv2
 import numpy as np
 from factories import cut_payload
 from mcap.reader import make_reader
-from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.rosbag1 import Writer as Writer1
@@ -30,6 +29,7 @@ from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from flowpro_data import profile
+from flowpro_data.log_rewrite import RewrittenMessage, rewrite_images
 
 STRING = "std_msgs/msg/String"
 
@@ -178,40 +178,20 @@ def copy_mcap_with_raw_images(mcap_path: Path, out: Path, encoding: str, pad: in
     """A copy of the MCAP log whose CompressedImage channels become raw sensor_msgs/msg/Image channels
     (/camera/NAME/image_raw, ROS 2 CDR) with the JPEGs' decoded pixels; everything else is copied as is."""
     encode = serialize_dynamic("sensor_msgs/msg/Image", IMAGE_MSGDEF)["sensor_msgs/msg/Image"]
-    factory = DecoderFactory()
-    with open(mcap_path, "rb") as f, open(out, "wb") as g:
-        reader = make_reader(f)
-        writer = McapWriter(g)
-        writer.start(profile=profile.PROFILE)
-        schemas: dict[str, int] = {}
-        channels: dict[str, int] = {}
-        decoders: dict[int, Any] = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            raw = schema is not None and schema.name == profile.SCHEMA_COMPRESSED_IMAGE
-            name, fmt, text = (("sensor_msgs/msg/Image", "ros2msg", IMAGE_MSGDEF.encode()) if raw else
-                               (schema.name, schema.encoding, schema.data))
-            if name not in schemas:
-                schemas[name] = writer.register_schema(name, fmt, text)
-            topic = channel.topic.replace("/compressed", "/image_raw") if raw else channel.topic
-            if topic not in channels:
-                channels[topic] = writer.register_channel(topic, channel.message_encoding, schemas[name])
-            data = message.data
-            if raw:
-                if channel.id not in decoders:
-                    decoders[channel.id] = factory.decoder_for("cdr", schema)
-                msg = decoders[channel.id](message.data)
-                img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
-                h, w = img.shape[:2]
-                rows = raw_pixels(img, encoding).reshape(h, -1)
-                rows = np.concatenate([rows, np.zeros((h, pad), np.uint8)], axis=1)
-                data = encode({"header": {"stamp": {"sec": msg.header.stamp.sec, "nanosec": msg.header.stamp.nanosec},
-                                          "frame_id": msg.header.frame_id},
-                               "height": h, "width": w, "encoding": encoding, "is_bigendian": 0,
-                               "step": rows.shape[1], "data": rows.tobytes()})
-            writer.add_message(channels[topic], log_time=message.log_time, publish_time=message.publish_time,
-                               data=data, sequence=message.sequence)
-        writer.finish()
-    return out
+
+    def to_raw(topic: str, msg: Any) -> RewrittenMessage:
+        img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+        h, w = img.shape[:2]
+        rows = raw_pixels(img, encoding).reshape(h, -1)
+        rows = np.concatenate([rows, np.zeros((h, pad), np.uint8)], axis=1)
+        data = encode({"header": {"stamp": {"sec": msg.header.stamp.sec, "nanosec": msg.header.stamp.nanosec},
+                                  "frame_id": msg.header.frame_id},
+                       "height": h, "width": w, "encoding": encoding, "is_bigendian": 0,
+                       "step": rows.shape[1], "data": rows.tobytes()})
+        return RewrittenMessage(topic.replace("/compressed", "/image_raw"), "sensor_msgs/msg/Image", "ros2msg",
+                                IMAGE_MSGDEF.encode(), data)
+
+    return rewrite_images(mcap_path, out, to_raw)
 
 
 VIDEO_MSGDEF = ("builtin_interfaces/Time timestamp\nstring frame_id\nuint8[] data\nstring format\n" + "=" * 80
@@ -248,48 +228,23 @@ def copy_mcap_with_video(mcap_path: Path, out: Path, fmt: str = "h264", gop: int
     """A copy of the MCAP log whose CompressedImage channels become foxglove CompressedVideo channels
     (/camera/NAME/video; ROS 2 CDR foxglove_msgs/msg/CompressedVideo, or JSON foxglove.CompressedVideo), the
     JPEG frames encoded as ``fmt`` Annex B packets; everything else is copied as is."""
-    factory = DecoderFactory()
     encode_cdr = serialize_dynamic("foxglove_msgs/msg/CompressedVideo", VIDEO_MSGDEF)[
         "foxglove_msgs/msg/CompressedVideo"]
-    with open(mcap_path, "rb") as f, open(out, "wb") as g:
-        reader = make_reader(f)
-        writer = McapWriter(g)
-        writer.start(profile=profile.PROFILE)
-        schemas: dict[str, int] = {}
-        channels: dict[str, int] = {}
-        decoders: dict[int, Any] = {}
-        encoders: dict[str, AnnexBEncoder] = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            video = schema is not None and schema.name == profile.SCHEMA_COMPRESSED_IMAGE
-            if video and encoding == "json":
-                name, sfmt, text = "foxglove.CompressedVideo", "jsonschema", b"{}"
-            elif video:
-                name, sfmt, text = "foxglove_msgs/msg/CompressedVideo", "ros2msg", VIDEO_MSGDEF.encode()
-            else:
-                name, sfmt, text = schema.name, schema.encoding, schema.data
-            if name not in schemas:
-                schemas[name] = writer.register_schema(name, sfmt, text)
-            topic = channel.topic.replace("/compressed", "/video") if video else channel.topic
-            if topic not in channels:
-                channels[topic] = writer.register_channel(topic, "json" if video and encoding == "json"
-                                                          else channel.message_encoding, schemas[name])
-            data = message.data
-            if video:
-                if channel.id not in decoders:
-                    decoders[channel.id] = factory.decoder_for("cdr", schema)
-                msg = decoders[channel.id](message.data)
-                img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
-                if topic not in encoders:
-                    encoders[topic] = AnnexBEncoder(fmt, gop, *img.shape[:2])
-                packet = encoders[topic].encode(img)
-                sec, nsec = msg.header.stamp.sec, msg.header.stamp.nanosec
-                if encoding == "json":
-                    data = json.dumps({"timestamp": {"sec": sec, "nsec": nsec}, "frame_id": msg.header.frame_id,
-                                       "data": base64.b64encode(packet).decode(), "format": fmt}).encode()
-                else:
-                    data = encode_cdr({"timestamp": {"sec": sec, "nanosec": nsec}, "frame_id": msg.header.frame_id,
-                                       "data": packet, "format": fmt})
-            writer.add_message(channels[topic], log_time=message.log_time, publish_time=message.publish_time,
-                               data=data, sequence=message.sequence)
-        writer.finish()
-    return out
+    encoders: dict[str, AnnexBEncoder] = {}
+
+    def to_video(topic: str, msg: Any) -> RewrittenMessage:
+        topic = topic.replace("/compressed", "/video")
+        img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+        if topic not in encoders:
+            encoders[topic] = AnnexBEncoder(fmt, gop, *img.shape[:2])
+        packet = encoders[topic].encode(img)
+        sec, nsec = msg.header.stamp.sec, msg.header.stamp.nanosec
+        if encoding == "json":
+            data = json.dumps({"timestamp": {"sec": sec, "nsec": nsec}, "frame_id": msg.header.frame_id,
+                               "data": base64.b64encode(packet).decode(), "format": fmt}).encode()
+            return RewrittenMessage(topic, "foxglove.CompressedVideo", "jsonschema", b"{}", data, "json")
+        data = encode_cdr({"timestamp": {"sec": sec, "nanosec": nsec}, "frame_id": msg.header.frame_id,
+                           "data": packet, "format": fmt})
+        return RewrittenMessage(topic, "foxglove_msgs/msg/CompressedVideo", "ros2msg", VIDEO_MSGDEF.encode(), data)
+
+    return rewrite_images(mcap_path, out, to_video)
