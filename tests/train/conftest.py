@@ -2,10 +2,23 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import pytest
+import torch
 from train_fixtures import MiniPipeline, build_mini_pipeline
 
 
 @pytest.fixture(scope="session")
 def mini(tmp_path_factory: pytest.TempPathFactory) -> MiniPipeline:
     return build_mini_pipeline(tmp_path_factory.mktemp("mini"))
+
+
+@pytest.fixture
+def float64() -> Iterator[None]:
+    """torch's default dtype float64 for one test (modules of exact math use it for all their tests:
+    ``pytestmark = pytest.mark.usefixtures("float64")``); the old default is restored afterwards."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Iterator
 
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from train_helpers import LOSS_CFG
 
 from flowpro_data.train.losses import (
     contrastive_term,
@@ -19,23 +19,14 @@ from flowpro_data.train.losses import (
     proximal_term,
     rpro_loss,
 )
-from flowpro_data.train.policy import FlowPolicy, PolicyConfig
+from flowpro_data.train.policy import FlowPolicy
 
-CFG = PolicyConfig(state_dim=3, action_dim=2, horizon=4, hidden=16, depth=2, time_features=8, n_execute=2)
-
-
-@pytest.fixture(autouse=True)
-def float64() -> Iterator[None]:
-    """The math is checked in float64; the default dtype is restored for the other test modules."""
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
+pytestmark = pytest.mark.usefixtures("float64")  # the math is checked in float64 (tests/train/conftest.py)
 
 
 def tiny_policy(seed: int = 0) -> FlowPolicy:
     torch.manual_seed(seed)
-    return FlowPolicy(CFG).double()
+    return FlowPolicy(LOSS_CFG).double()
 
 
 def batch(seed: int = 1, B: int = 5, K: int = 3) -> tuple[torch.Tensor, ...]:

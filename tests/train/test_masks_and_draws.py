@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +11,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from train_helpers import LOSS_CFG
 
 from flowpro_data.train.data import PolicyFrames, demonstration_tuples, table_tuples
 from flowpro_data.train.losses import contrastive_term, flow_matching_loss
@@ -20,15 +20,7 @@ from flowpro_data.train.objective import LossWeights, TupleBatch, chunk_pair_los
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 from flowpro_data.train.trainer import TrainConfig, TupleSet, concat_tuples, step_draws, train_round
 
-CFG = PolicyConfig(state_dim=3, action_dim=2, horizon=4, hidden=16, depth=2, time_features=8, n_execute=2)
-
-
-@pytest.fixture(autouse=True)
-def float64() -> Iterator[None]:
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
+pytestmark = pytest.mark.usefixtures("float64")  # the math is checked in float64 (tests/train/conftest.py)
 
 
 # ------------------------------------------------------------------------------------------ the masked loss
@@ -61,7 +53,7 @@ def test_masked_loss_equals_the_mean_on_full_chunks_and_padded_steps_carry_zero_
 
 def tiny(seed: int) -> FlowPolicy:
     torch.manual_seed(seed)
-    return FlowPolicy(CFG).double()
+    return FlowPolicy(LOSS_CFG).double()
 
 
 def batch_of(seed: int, identical: bool, B: int = 6, K: int = 3) -> TupleBatch:

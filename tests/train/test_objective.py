@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import pytest
 import torch
@@ -24,13 +24,7 @@ from flowpro_data.train.objective import (
 from flowpro_data.train.policy import FlowPolicy, PolicyConfig
 from flowpro_data.train.trainer import TrainConfig, TupleSet, train_round
 
-
-@pytest.fixture(autouse=True)
-def float64() -> Iterator[None]:
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
+pytestmark = pytest.mark.usefixtures("float64")  # the math is checked in float64 (tests/train/conftest.py)
 
 
 def log_sigmoid(x: float) -> float:

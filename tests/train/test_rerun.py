@@ -4,17 +4,15 @@ rerun of other data, init or settings is refused with the differences listed (or
 
 from __future__ import annotations
 
-import copy
 import json
 import shutil
 from pathlib import Path
 
 import pytest
 import torch
-from test_trainer import CFG, flat_params, toy_tuples
 from train_fixtures import MiniPipeline
+from train_helpers import TOY_CFG, flat_params, killed_at_step, resume_setup, toy_tuples
 
-from flowpro_data.train import trainer
 from flowpro_data.train.cli import main
 from flowpro_data.train.policy import FlowPolicy
 from flowpro_data.train.trainer import TrainConfig, train_round
@@ -26,32 +24,16 @@ def rows(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
-def test_resumed_round_writes_every_step_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_resumed_round_writes_every_step_once(tmp_path: Path) -> None:
     cfg = TrainConfig(method="rpro", steps=30, batch_size=20, lr=1e-3, warmup_steps=5)
-    buffers = {"current": toy_tuples(64, 5, False), "sft": toy_tuples(64, 6, True)}
-    torch.manual_seed(1)
-    ref = FlowPolicy(CFG).requires_grad_(False)
-    torch.manual_seed(2)
-    straight = FlowPolicy(CFG)
-    resumed = copy.deepcopy(straight)
+    buffers, ref, straight, resumed = resume_setup()
     train_round(straight, ref, buffers, 1, cfg, metrics_path=tmp_path / "a.jsonl", state_dir=tmp_path / "a",
                 save_every=10)
-    real_loss = trainer.method_loss
-    calls = {"n": 0}
-
-    def crash_at_step_24(*args, **kwargs):  # type: ignore[no-untyped-def]
-        calls["n"] += 1
-        if calls["n"] == 25:
-            raise KeyboardInterrupt("simulated kill")
-        return real_loss(*args, **kwargs)
-
-    monkeypatch.setattr(trainer, "method_loss", crash_at_step_24)
-    with pytest.raises(KeyboardInterrupt):
+    with killed_at_step(24):
         train_round(resumed, ref, buffers, 1, cfg, metrics_path=tmp_path / "b.jsonl", state_dir=tmp_path / "b",
                     save_every=10)
-    monkeypatch.setattr(trainer, "method_loss", real_loss)
     assert [r["step"] for r in rows(tmp_path / "b.jsonl")] == list(range(24))  # saved at 20: 20..23 rerun
-    train_round(FlowPolicy(CFG), ref, buffers, 1, cfg, metrics_path=tmp_path / "b.jsonl", state_dir=tmp_path / "b",
+    train_round(FlowPolicy(TOY_CFG), ref, buffers, 1, cfg, metrics_path=tmp_path / "b.jsonl", state_dir=tmp_path / "b",
                 save_every=10)
     assert [r["step"] for r in rows(tmp_path / "b.jsonl")] == list(range(30))
     assert rows(tmp_path / "b.jsonl") == rows(tmp_path / "a.jsonl")  # the very numbers of the uninterrupted run
@@ -61,11 +43,11 @@ def test_finished_round_reruns_as_a_no_op(tmp_path: Path) -> None:
     cfg = TrainConfig(method="sft", steps=12, batch_size=8, warmup_steps=2)
     buffers = {"sft": toy_tuples(64, 7, True)}
     torch.manual_seed(0)
-    policy = FlowPolicy(CFG)
+    policy = FlowPolicy(TOY_CFG)
     train_round(policy, None, buffers, 0, cfg, metrics_path=tmp_path / "m.jsonl", state_dir=tmp_path / "s")
     after = flat_params(policy)
     metrics = (tmp_path / "m.jsonl").read_bytes()
-    again = FlowPolicy(CFG)
+    again = FlowPolicy(TOY_CFG)
     res = train_round(again, None, buffers, 0, cfg, metrics_path=tmp_path / "m.jsonl", state_dir=tmp_path / "s")
     assert (tmp_path / "m.jsonl").read_bytes() == metrics
     assert torch.equal(flat_params(again), after) and len(res.losses) == 12  # the saved weights, no extra steps

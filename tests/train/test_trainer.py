@@ -8,32 +8,18 @@ from pathlib import Path
 
 import pytest
 import torch
+from train_helpers import TOY_CFG, flat_params, killed_at_step, resume_setup, toy_tuples
 
 from flowpro_data.errors import FlowproError, UsageError
 from flowpro_data.train.mixing import BatchMixSampler, MixSchedule
 from flowpro_data.train.objective import LossWeights
-from flowpro_data.train.policy import FlowPolicy, PolicyConfig
-from flowpro_data.train.trainer import TrainConfig, TrainingDivergedError, TupleSet, lr_at, train_round
-
-CFG = PolicyConfig(state_dim=2, action_dim=2, horizon=4, hidden=32, depth=2, time_features=8, n_execute=2)
-
-
-def toy_tuples(n: int, seed: int, identical: bool) -> TupleSet:
-    """Good chunks follow the state; bad ones are offset by +1 (a tiny stand-in for pairs)."""
-    g = torch.Generator().manual_seed(seed)
-    s = torch.rand(n, 2, generator=g)
-    good = s[:, None, :].expand(n, 4, 2) * torch.linspace(1, 2, 4)[None, :, None]
-    bad = good + (0.0 if identical else 1.0)
-    return TupleSet(s, good.clone(), bad.clone(), torch.full((n,), identical))
-
-
-def flat_params(m: torch.nn.Module) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for p in m.parameters()])
+from flowpro_data.train.policy import FlowPolicy
+from flowpro_data.train.trainer import TrainConfig, TrainingDivergedError, lr_at, train_round
 
 
 def test_sft_changes_parameters_and_lowers_the_loss(tmp_path: Path) -> None:
     torch.manual_seed(0)
-    policy = FlowPolicy(CFG)
+    policy = FlowPolicy(TOY_CFG)
     before = flat_params(policy)
     metrics = tmp_path / "m.jsonl"
     res = train_round(policy, None, {"sft": toy_tuples(256, 0, True)}, 0,
@@ -47,7 +33,7 @@ def test_sft_changes_parameters_and_lowers_the_loss(tmp_path: Path) -> None:
 
 def test_rpro_round_changes_parameters_and_lowers_the_loss(tmp_path: Path) -> None:
     torch.manual_seed(0)
-    ref = FlowPolicy(CFG)
+    ref = FlowPolicy(TOY_CFG)
     train_round(ref, None, {"sft": toy_tuples(256, 1, True)}, 0,
                 TrainConfig(method="sft", steps=100, batch_size=32, lr=3e-3, lr_final=1e-3, warmup_steps=10),
                 schedule=MixSchedule(first_round={"sft": 1.0}))
@@ -97,7 +83,7 @@ def test_divergence_stops_with_a_clear_message_and_keeps_good_weights() -> None:
     bad = copy.deepcopy(clean)
     bad.chosen[poisoned, 0, 0] = float("nan")
     torch.manual_seed(0)
-    policy = FlowPolicy(CFG)
+    policy = FlowPolicy(TOY_CFG)
     reference_run = copy.deepcopy(policy)
     with pytest.raises(TrainingDivergedError) as err:
         train_round(policy, None, {"sft": bad}, 0, cfg, schedule=schedule)
@@ -107,37 +93,18 @@ def test_divergence_stops_with_a_clear_message_and_keeps_good_weights() -> None:
                 schedule=schedule)
     for (name, kept), (_, good) in zip(policy.state_dict().items(), reference_run.state_dict().items(), strict=True):
         assert torch.equal(kept, good), name
-    assert not torch.equal(flat_params(policy), flat_params(FlowPolicy(CFG)))  # not simply a fresh policy
+    assert not torch.equal(flat_params(policy), flat_params(FlowPolicy(TOY_CFG)))  # not simply a fresh policy
 
 
-def test_interrupted_training_resumes_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_interrupted_training_resumes_exactly(tmp_path: Path) -> None:
     """A run killed after its step-20 save and resumed ends with the very weights of an uninterrupted run."""
     cfg = TrainConfig(method="rpro", steps=40, batch_size=20, lr=1e-3, lr_final=3e-4, warmup_steps=5)
-    buffers = {"current": toy_tuples(64, 5, False), "sft": toy_tuples(64, 6, True)}
-    torch.manual_seed(1)
-    ref = FlowPolicy(CFG).requires_grad_(False)
-    torch.manual_seed(2)
-    straight = FlowPolicy(CFG)
-    resumed = copy.deepcopy(straight)
+    buffers, ref, straight, resumed = resume_setup()
     full = train_round(straight, ref, buffers, 1, cfg, state_dir=tmp_path / "a", save_every=10)
-
-    from flowpro_data.train import trainer
-
-    calls = {"n": 0}
-    real_loss = trainer.method_loss
-
-    def crash_at_step_25(*args, **kwargs):  # type: ignore[no-untyped-def]
-        calls["n"] += 1
-        if calls["n"] == 26:
-            raise KeyboardInterrupt("simulated kill")
-        return real_loss(*args, **kwargs)
-
-    monkeypatch.setattr(trainer, "method_loss", crash_at_step_25)
-    with pytest.raises(KeyboardInterrupt):
+    with killed_at_step(25):
         train_round(resumed, ref, buffers, 1, cfg, state_dir=tmp_path / "b", save_every=10)
-    monkeypatch.setattr(trainer, "method_loss", real_loss)
     torch.manual_seed(99)
-    fresh = FlowPolicy(CFG)  # a new process: other initial weights, other global RNG state
+    fresh = FlowPolicy(TOY_CFG)  # a new process: other initial weights, other global RNG state
     again = train_round(fresh, ref, buffers, 1, cfg, state_dir=tmp_path / "b", save_every=10)
     assert torch.equal(flat_params(fresh), flat_params(straight))
     assert again.losses == full.losses and again.r_w == full.r_w
@@ -146,8 +113,8 @@ def test_interrupted_training_resumes_exactly(tmp_path: Path, monkeypatch: pytes
 def test_resume_refuses_a_state_with_other_settings(tmp_path: Path) -> None:
     buffers = {"sft": toy_tuples(64, 7, True)}
     sched = MixSchedule(first_round={"sft": 1.0})
-    train_round(FlowPolicy(CFG), None, buffers, 0, TrainConfig(method="sft", steps=5, batch_size=8), schedule=sched,
+    train_round(FlowPolicy(TOY_CFG), None, buffers, 0, TrainConfig(method="sft", steps=5, batch_size=8), schedule=sched,
                 state_dir=tmp_path / "s")
     with pytest.raises(FlowproError, match="holds the state of a run with other settings"):
-        train_round(FlowPolicy(CFG), None, buffers, 0, TrainConfig(method="sft", steps=5, batch_size=16),
+        train_round(FlowPolicy(TOY_CFG), None, buffers, 0, TrainConfig(method="sft", steps=5, batch_size=16),
                     schedule=sched, state_dir=tmp_path / "s")
