@@ -13,7 +13,6 @@ import signal
 import struct
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 import zlib
@@ -24,6 +23,7 @@ import cv2
 import numpy as np
 import pytest
 import zstandard
+from child_memory import peak_rss_bytes
 from factories import JOINTS, T0_NS, LogSpec, textured_frame, write_log
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from mcap.reader import make_reader
@@ -236,28 +236,6 @@ def insert_after_chunk(log: Path, out: Path, record: bytes, index: int = 2) -> i
     at = offset + length
     out.write_bytes(data[:at] + record + data[at:])
     return at
-
-
-PEAK_RSS_WRAPPER = (
-    "import atexit, os, runpy, sys\n"
-    "def hwm():\n"
-    "    kb = next(line.split()[1] for line in open('/proc/self/status') if line.startswith('VmHWM:'))\n"
-    "    open(os.environ['FLOWPRO_TEST_HWM'], 'w').write(kb)\n"
-    "atexit.register(hwm)\n"
-    "sys.argv = ['flowpro-ingest', *sys.argv[1:]]\n"
-    "runpy.run_module('flowpro_data.ingest.cli', run_name='__main__', alter_sys=True)\n")
-"""Runs the ingest CLI and writes the process's own peak RSS (VmHWM, kB) at exit. getrusage's ru_maxrss of a
-child would not do: a spawned child keeps the high-water mark of the process it was spawned from (pytest),
-which can hide the child's own growth. The default ingest (one worker) reads and encodes in this process."""
-
-
-def peak_rss_bytes(args: list[str]) -> tuple[int, int]:
-    """Run the ingest CLI in a child process: (exit status, that child's peak resident memory in bytes)."""
-    with tempfile.TemporaryDirectory() as d:
-        hwm = Path(d) / "hwm"
-        proc = subprocess.run([sys.executable, "-c", PEAK_RSS_WRAPPER, *args], env=ENV | {"FLOWPRO_TEST_HWM": str(hwm)},
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
-        return proc.returncode, int(hwm.read_text()) * 1024
 
 
 @pytest.fixture(scope="module")

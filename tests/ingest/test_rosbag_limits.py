@@ -24,13 +24,13 @@ import pyarrow.parquet as pq
 import pytest
 import zstandard
 from bag_factories import copy_mcap_to_bag, raw_images
+from child_memory import peak_rss_bytes
 from factories import T0_NS, LogSpec, write_log
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
-from test_hostile import peak_rss_bytes
 
 from flowpro_data import profile
 from flowpro_data.errors import FlowproError
