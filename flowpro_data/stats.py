@@ -132,7 +132,7 @@ def _uint8_channel_stats(samples_chw: np.ndarray) -> Stats:
     ``np.histogram`` puts it."""
     n, channels, height, width = samples_chw.shape
     pixels = n * height * width
-    counts = np.stack([np.bincount(samples_chw[:, c].ravel(), minlength=256) for c in range(channels)])
+    counts = _value_counts(samples_chw)
     values = np.arange(256, dtype=np.float64)
     weights = counts.astype(np.float64)
     mean = (weights @ values) / pixels
@@ -146,6 +146,22 @@ def _uint8_channel_stats(samples_chw: np.ndarray) -> Stats:
         bins = np.clip(np.searchsorted(edges[c], values[present[c]], side="right") - 1, 0, HISTOGRAM_BINS - 1)
         hist[c] = np.bincount(bins, weights=weights[c][present[c]], minlength=HISTOGRAM_BINS)
     return _finish(mean, mean_sq, lo, hi, hist, edges, pixels)
+
+
+def _value_counts(samples_chw: np.ndarray) -> np.ndarray:
+    """(C, 256) int64: how often each uint8 value occurs per channel. OpenCV's histogram of each frame's
+    plane (SIMD, no copy; its float32 counts are exact below 2**24 pixels per plane), summed as integers;
+    np.bincount of the channel's gathered values (a strided copy) is 10-100x slower on video frames."""
+    n, channels, height, width = samples_chw.shape
+    if height * width >= 2**24 or not samples_chw.flags.c_contiguous:
+        return np.stack([np.bincount(samples_chw[:, c].ravel(), minlength=256) for c in range(channels)])
+    import cv2  # the ingest's image decoder; imported here so that the stats module stays light
+
+    counts = np.zeros((channels, 256), dtype=np.int64)
+    for i in range(n):
+        for c in range(channels):
+            counts[c] += cv2.calcHist([samples_chw[i, c]], [0], None, [256], [0, 256])[:, 0].astype(np.int64)
+    return counts
 
 
 def _edges(lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:

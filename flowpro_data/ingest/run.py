@@ -12,9 +12,11 @@ import contextlib
 import errno
 import fcntl
 import hashlib
+import importlib
 import json
 import os
 import shutil
+import threading
 from collections.abc import Iterator
 from contextlib import closing
 from dataclasses import asdict, dataclass, field, replace
@@ -276,8 +278,15 @@ def run_ingest(cfg: IngestConfig) -> IngestReport:
             raise OutputError(f"{exc}{_stopped(stage)}") from exc
 
 
+def _import_pandas_in_background() -> None:
+    """Start importing pandas, which pyarrow loads the first time the dataset writer builds a table (about
+    0.3 s): here it overlaps reading the logs instead of delaying the assembly after the encoders."""
+    threading.Thread(target=importlib.import_module, args=("pandas",), daemon=True, name="import-pandas").start()
+
+
 def _run_locked(cfg: IngestConfig, out: Path, stage: Path) -> IngestReport:
     recover_swap(out, stage)
+    _import_pandas_in_background()
     sources = discover_logs(list(cfg.inputs))
     check_output(out, [Path(p) for p in cfg.inputs] + [f for s in sources for f in s.files],
                  append=cfg.append, overwrite=cfg.overwrite)

@@ -89,6 +89,15 @@ def test_image_stats_equal_lerobots_bit_for_bit(shape: tuple[int, ...], dtype: t
     assert_same_stats(stats.image_stats(frames), lerobot_image_stats(frames))
 
 
+def test_image_stats_of_a_strided_view_equal_lerobots() -> None:
+    """Frames that are a view of (N, H, W, C) data (not C-contiguous as (N, C, H, W)) take the other
+    counting path; the stats are the same bits."""
+    frames_hwc = np.random.default_rng(3).integers(0, 256, (6, 20, 24, 3), dtype=np.uint8)
+    view = frames_hwc.transpose(0, 3, 1, 2)
+    assert not view.flags.c_contiguous
+    assert_same_stats(stats.image_stats(view), lerobot_image_stats(np.ascontiguousarray(view)))
+
+
 def test_aggregate_equals_lerobots_over_episodes() -> None:
     """Running (one episode at a time, as save_episode does) and all at once, images included."""
     rng = np.random.default_rng(7)
