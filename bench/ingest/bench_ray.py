@@ -20,11 +20,11 @@ import argparse
 import hashlib
 import json
 import os
-import platform
 from pathlib import Path
 
 from flowpro_data.keys import FLOWPRO_META_PATH
 
+from ..measure import results_header
 from .bench_ingest import ingest, make_log
 
 RUNS: dict[str, tuple[str, ...]] = {
@@ -79,7 +79,7 @@ def main() -> int:
     base = best[names[0]]
     reference = digests(work / "ds0")
     summary = {
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+        **results_header("bench.ingest.bench_ray"),
         "logs": args.logs, "seconds_per_log": args.seconds, "runs": runs, "best": best,
         "ratio_to_baseline": {name: round(r["fps"] / base["fps"], 2) for name, r in best.items()},
         "identical_to_baseline": {name: digests(work / f"ds{k}") == reference for k, name in enumerate(names)},
