@@ -65,9 +65,12 @@ def pro_loss(r_w: Tensor, r_l: Tensor) -> Tensor:
     return contrastive_term(r_w, r_l) + (proximal_term(r_w) + proximal_term(r_l)).mean()
 
 
-def sft_loss(l_w: Tensor) -> Tensor:
-    """Behaviour cloning on the chosen chunk: E[l_theta(s, a_w)]."""
-    return l_w.mean()
+def sft_loss(l_w: Tensor, keep: Tensor | None = None) -> Tensor:
+    """Behaviour cloning on the chosen chunk: E[l_theta(s, a_w)], over the tuples where ``keep`` (B,) bool
+    holds if it is given (zero, with a gradient of zero, when it holds nowhere)."""
+    if keep is None:
+        return l_w.mean()
+    return (l_w * keep).sum() / keep.sum().clamp(min=1)
 
 
 def dpo_sft_loss(r_w: Tensor, r_l: Tensor, l_w: Tensor, lambda_sft: float) -> Tensor:
@@ -75,6 +78,8 @@ def dpo_sft_loss(r_w: Tensor, r_l: Tensor, l_w: Tensor, lambda_sft: float) -> Te
     return contrastive_term(r_w, r_l) + lambda_sft * sft_loss(l_w)
 
 
-def rpro_loss(r_w: Tensor, r_l: Tensor, l_w: Tensor, lambda_pro: float, lambda_sft: float) -> Tensor:
-    """L_RPRO = lambda_PRO * L_PRO + lambda_SFT * E[l_theta(s, a_w)] (FlowPRO, arXiv 2606.05468)."""
-    return lambda_pro * pro_loss(r_w, r_l) + lambda_sft * sft_loss(l_w)
+def rpro_loss(r_w: Tensor, r_l: Tensor, l_w: Tensor, lambda_pro: float, lambda_sft: float,
+              sft_keep: Tensor | None = None) -> Tensor:
+    """L_RPRO = lambda_PRO * L_PRO + lambda_SFT * E[l_theta(s, a_w)] (FlowPRO, arXiv 2606.05468); with
+    ``sft_keep`` the SFT expectation runs over those tuples only (``rpro_corrections``)."""
+    return lambda_pro * pro_loss(r_w, r_l) + lambda_sft * sft_loss(l_w, sft_keep)

@@ -62,6 +62,8 @@ class LossTerms:
     l_w: Tensor
     r_w: Tensor | None = None
     r_l: Tensor | None = None
+    identical: Tensor | None = None
+    """(B,) bool: the identical tuples (the operator's corrections and the demonstrations)."""
 
     def rewards(self) -> tuple[Tensor, Tensor]:
         if self.r_w is None or self.r_l is None:
@@ -90,6 +92,12 @@ def _pro(terms: LossTerms, w: LossWeights) -> Tensor:
 
 def _rpro(terms: LossTerms, w: LossWeights) -> Tensor:
     return rpro_loss(*terms.rewards(), terms.l_w, w.lambda_pro, w.lambda_sft)
+
+
+def _rpro_corrections(terms: LossTerms, w: LossWeights) -> Tensor:
+    if terms.identical is None:
+        raise ValueError("rpro_corrections needs the batch's identical mask")
+    return rpro_loss(*terms.rewards(), terms.l_w, w.lambda_pro, w.lambda_sft, sft_keep=terms.identical)
 
 
 @dataclass(frozen=True)
@@ -142,6 +150,12 @@ METHOD_TABLE: dict[str, MethodSpec] = {s.name: s for s in (
     MethodSpec("rpro", _rpro, uses_rejected=True, needs_reference=True, corrections_only=False,
                default_beta=DEFAULT_BETA, help="RPRO: lambda_PRO x L_PRO + lambda_SFT x behaviour cloning on the "
                "chosen chunk", citation=_PAPER),
+    MethodSpec("rpro_corrections", _rpro_corrections, uses_rejected=True, needs_reference=True,
+               corrections_only=False, default_beta=DEFAULT_BETA,
+               help="RPRO with its SFT term on the identical tuples only (the operator's corrections and the "
+               "demonstrations, DAgger's data): the synthetic chosen chunks enter through L_PRO alone. Not in "
+               "the paper; a variant of this project (bench/RESULTS.md)",
+               citation=f"{_PAPER}; DAgger, arXiv 1011.0686"),
 )}
 METHODS: tuple[str, ...] = tuple(METHOD_TABLE)
 PREFERENCE_METHODS: tuple[str, ...] = tuple(m for m, s in METHOD_TABLE.items() if s.uses_rejected)
@@ -228,7 +242,7 @@ def method_loss(model: FlowLossModel, batch: TupleBatch, method: str, w: LossWei
     assert beta is not None  # MethodSpec guarantees it for methods that use the rejected chunks
     r_w = implicit_reward(batch.ref_w, l_w, beta)
     r_l = implicit_reward(torch.where(batch.identical, batch.ref_w, batch.ref_l), l_l, beta)
-    return StepOutput(spec.loss(LossTerms(l_w, r_w, r_l), w), l_w, r_w, r_l)
+    return StepOutput(spec.loss(LossTerms(l_w, r_w, r_l, batch.identical), w), l_w, r_w, r_l)
 
 
 def reference_losses(ref: FlowLossModel, batch: TupleBatch, rejected: bool = True) -> tuple[Tensor, Tensor]:

@@ -18,6 +18,7 @@ from flowpro_data.train.losses import (
     pro_loss,
     proximal_term,
     rpro_loss,
+    sft_loss,
 )
 from flowpro_data.train.policy import FlowPolicy
 
@@ -116,3 +117,18 @@ def test_gradients_match_finite_differences(which: str) -> None:
             flat[i] = old
             numeric = (up - down) / (2 * h)
             assert float(p.grad.view(-1)[i]) == pytest.approx(numeric, rel=1e-5, abs=1e-8)
+
+
+def test_sft_loss_with_a_mask_averages_the_kept_tuples_and_ignores_the_rest() -> None:
+    l_w = torch.tensor([1.0, 2.0, 4.0, 8.0], requires_grad=True)
+    keep = torch.tensor([True, False, True, False])
+    loss = sft_loss(l_w, keep)
+    assert loss.item() == pytest.approx((1.0 + 4.0) / 2, rel=1e-12)
+    loss.backward()
+    assert l_w.grad is not None and l_w.grad.tolist() == [0.5, 0.0, 0.5, 0.0]
+    # nothing kept: zero, with a zero (not NaN) gradient
+    l_w.grad = None
+    none = sft_loss(l_w, torch.zeros(4, dtype=torch.bool))
+    none.backward()
+    assert none.item() == 0.0 and l_w.grad.tolist() == [0.0] * 4
+    assert sft_loss(l_w.detach(), torch.ones(4, dtype=torch.bool)).item() == sft_loss(l_w.detach()).item()

@@ -82,6 +82,14 @@ def test_method_loss_matches_hand_computed_values_for_rpro_and_the_identical_pat
     alone = method_loss(policy, one, "rpro", w)
     assert alone.loss.item() == pytest.approx(math.log(2) + 2 * prox(-0.25) + 0.5 * 1.25, rel=1e-12)
     assert method_loss(policy, one, "dpo", w).loss.item() == pytest.approx(math.log(2), rel=1e-12)
+    # rpro_corrections: the same PRO term, the SFT term on the identical tuple (1.25) alone
+    corrections = method_loss(policy, batch, "rpro_corrections", w)
+    assert corrections.loss.item() == pytest.approx(1.0 * (contrastive + proximal) + 0.5 * 1.25, rel=1e-12)
+    # a batch of preference tuples only has no SFT term: the loss is L_PRO
+    prefs = TupleBatch(**{f.name: getattr(batch, f.name)[:1] for f in dataclasses.fields(batch)
+                          if getattr(batch, f.name) is not None})
+    pro_only = method_loss(policy, prefs, "rpro_corrections", w)
+    assert pro_only.loss.item() == pytest.approx(-log_sigmoid(0.5) + prox(0.25) + prox(-0.25), rel=1e-12)
 
 
 def test_padded_steps_carry_no_loss_by_hand() -> None:
@@ -99,7 +107,7 @@ def test_padded_steps_carry_no_loss_by_hand() -> None:
 
 
 # ------------------------------------------------------------------------------------------ the table
-def _expected(method: str, l_w: Tensor, r_w: Tensor, r_l: Tensor, w: LossWeights) -> Tensor:
+def _expected(method: str, l_w: Tensor, r_w: Tensor, r_l: Tensor, w: LossWeights, identical: Tensor) -> Tensor:
     """Each method's loss written out independently of losses.py (a new table entry without a formula
     here fails test_every_method_has_an_independent_formula)."""
     ls = torch.nn.functional.logsigmoid
@@ -112,6 +120,7 @@ def _expected(method: str, l_w: Tensor, r_w: Tensor, r_l: Tensor, w: LossWeights
         "dpo_sft": lambda: contrastive + w.lambda_sft * l_w.mean(),
         "pro": lambda: contrastive + proximal,
         "rpro": lambda: w.lambda_pro * (contrastive + proximal) + w.lambda_sft * l_w.mean(),
+        "rpro_corrections": lambda: w.lambda_pro * (contrastive + proximal) + w.lambda_sft * l_w[identical].mean(),
     }
     return formulas[method]()
 
@@ -133,7 +142,7 @@ TINY = PolicyConfig(state_dim=3, action_dim=2, horizon=4, hidden=16, depth=2, ti
 def test_every_method_has_an_independent_formula() -> None:
     z = torch.zeros(1)
     for m in METHODS:
-        _expected(m, z, z, z, LossWeights())
+        _expected(m, z, z, z, LossWeights(), torch.ones(1, dtype=torch.bool))
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -149,9 +158,9 @@ def test_each_method_dispatches_to_its_loss_and_its_traits_hold(method: str) -> 
         assert out.r_w is not None and out.r_l is not None
         assert spec.default_beta is not None and spec.beta(w) == spec.default_beta
         assert torch.equal(out.r_w[batch.identical], out.r_l[batch.identical])
-        expected = _expected(method, out.l_w, out.r_w, out.r_l, w)
+        expected = _expected(method, out.l_w, out.r_w, out.r_l, w, batch.identical)
     else:
-        expected = _expected(method, out.l_w, out.l_w, out.l_w, w)
+        expected = _expected(method, out.l_w, out.l_w, out.l_w, w, batch.identical)
     assert float(out.loss) == pytest.approx(float(expected), rel=1e-12)
     # the rejected chunks and the reference's losses matter exactly when the table says so
     other = dataclasses.replace(batch, rejected=batch.rejected + 1.0, ref_w=batch.ref_w + 0.5,
@@ -174,7 +183,8 @@ def test_only_dagger_trains_on_corrections_only() -> None:
 
 
 def test_an_unknown_method_is_an_error_listing_the_valid_ones() -> None:
-    with pytest.raises(UsageError, match=r"unknown method 'ppo' \(valid: sft, dagger, dpo, dpo_sft, pro, rpro\)"):
+    valid = r"\(valid: sft, dagger, dpo, dpo_sft, pro, rpro, rpro_corrections\)"
+    with pytest.raises(UsageError, match=r"unknown method 'ppo' " + valid):
         method_spec("ppo")
     with pytest.raises(UsageError, match="unknown method 'ppo'"):
         method_loss(FlowPolicy(TINY).double(), random_batch(2), "ppo", LossWeights())

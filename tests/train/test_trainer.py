@@ -55,8 +55,8 @@ def test_rpro_round_changes_parameters_and_lowers_the_loss(tmp_path: Path) -> No
 
 
 def test_config_checks_list_every_problem() -> None:
-    with pytest.raises(UsageError, match="method 'ppo' \\(valid: sft, dagger, dpo, dpo_sft, pro, rpro\\); "
-                                         "steps must be >= 1"):
+    with pytest.raises(UsageError, match="method 'ppo' \\(valid: sft, dagger, dpo, dpo_sft, pro, rpro, "
+                                         "rpro_corrections\\); steps must be >= 1"):
         TrainConfig(method="ppo", steps=0)
 
 
