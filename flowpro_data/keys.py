@@ -9,7 +9,8 @@ tests/test_dataset.py checks that the two agree. :mod:`flowpro_data.dataset` rea
 
 from __future__ import annotations
 
-from typing import Final
+from collections.abc import Mapping
+from typing import Any, Final
 
 OBS_STATE: Final = "observation.state"
 OBS_ENV_STATE: Final = "observation.environment_state"
@@ -37,6 +38,11 @@ INTERVENTIONS_PATH: Final = "meta/interventions.parquet"
 FLOWPRO_META_PATH: Final = "meta/flowpro.json"
 PAIRS_DIR: Final = "pairs"
 PAIRS_FILE_PATTERN: Final = "round-{round_k:03d}.parquet"
+
+
+def video_keys(features: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The video features of an info.json ``features`` mapping (dtype "video"), in its order."""
+    return [k for k, f in features.items() if f.get("dtype") == "video"]
 
 
 def camera_key(name: str) -> str:

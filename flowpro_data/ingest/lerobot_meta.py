@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 
 from flowpro_data.console import get_logger
 from flowpro_data.errors import DatasetError
-from flowpro_data.keys import CHUNK_FILE_PATTERN, DATA_DIR, EPISODES_DIR, INFO_PATH, VIDEO_DIR
+from flowpro_data.keys import CHUNK_FILE_PATTERN, DATA_DIR, EPISODES_DIR, INFO_PATH, VIDEO_DIR, video_keys
 from flowpro_data.recipe import VideoSettings
 from flowpro_data.stats import Stats, aggregate_stats
 
@@ -238,7 +238,7 @@ class DatasetMeta:
 
     @property
     def video_keys(self) -> list[str]:
-        return [k for k, ft in self.features.items() if ft["dtype"] == "video"]
+        return video_keys(self.features)
 
     @property
     def total_episodes(self) -> int:

@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from flowpro_data.errors import DatasetError
-from flowpro_data.keys import CHUNK_FILE_GLOB, EPISODES_DIR, INFO_PATH, INTERVENTION_INDEX, PHASE
+from flowpro_data.keys import CHUNK_FILE_GLOB, EPISODES_DIR, INFO_PATH, INTERVENTION_INDEX, PHASE, video_keys
 
 INTERVENTION_COLUMNS: dict[str, str] = {
     "intervention": "dagger",
@@ -80,7 +80,7 @@ class LerobotSource:
 
     @property
     def video_keys(self) -> list[str]:
-        return [k for k, f in self.features.items() if f["dtype"] == "video"]
+        return video_keys(self.features)
 
     def data_path(self, chunk_file: tuple[int, int]) -> Path:
         return self.root / self.info["data_path"].format(chunk_index=chunk_file[0], file_index=chunk_file[1])
@@ -187,10 +187,10 @@ def _read_episodes(root: Path, info: dict[str, Any]) -> tuple[SourceEpisode, ...
     if not files:
         raise DatasetError(f"{root} is not a complete LeRobot dataset: no {EPISODES_DIR}/{CHUNK_FILE_GLOB}.parquet")
     features = info["features"]
-    video_keys = [k for k, f in features.items() if f["dtype"] == "video"]
+    video_features = video_keys(features)
     stats_keys = [k for k, f in features.items() if f["dtype"] in STATS_REUSED_DTYPES]
     wanted = list(EPISODE_COLUMNS)
-    for key in video_keys:
+    for key in video_features:
         wanted += [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")]
     rows: list[dict[str, Any]] = []
     for path in files:
@@ -208,13 +208,13 @@ def _read_episodes(root: Path, info: dict[str, Any]) -> tuple[SourceEpisode, ...
     if len(rows) != info.get("total_episodes"):
         raise DatasetError(f"{root / INFO_PATH}: total_episodes is {info.get('total_episodes')} but "
                            f"meta/episodes lists {len(rows)} episodes")
-    return tuple(_episode(r, video_keys, stats_keys) for r in rows)
+    return tuple(_episode(r, video_features, stats_keys) for r in rows)
 
 
-def _episode(row: dict[str, Any], video_keys: list[str], stats_keys: list[str]) -> SourceEpisode:
+def _episode(row: dict[str, Any], video_features: list[str], stats_keys: list[str]) -> SourceEpisode:
     videos = {k: VideoSpan(int(row[f"videos/{k}/chunk_index"]), int(row[f"videos/{k}/file_index"]),
                            float(row[f"videos/{k}/from_timestamp"]), float(row[f"videos/{k}/to_timestamp"]))
-              for k in video_keys}
+              for k in video_features}
     stats: dict[str, dict[str, np.ndarray]] = {}
     for key in stats_keys:
         prefix = f"stats/{key}/"

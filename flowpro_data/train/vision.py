@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from flowpro_data.dataset import episode_files, parquet_columns, read_info, read_parquet
 from flowpro_data.errors import DatasetError
-from flowpro_data.keys import camera_key
+from flowpro_data.keys import camera_key, video_keys
 
 
 class ImageEncoder(nn.Module):
@@ -85,7 +85,7 @@ def tuple_images(root: Path, camera: str, episode_index: np.ndarray, frame_index
     key = camera_key(camera)
     info = read_info(root)
     if key not in info["features"]:
-        cams = [k.split(".")[-1] for k, v in info["features"].items() if v.get("dtype") == "video"]
+        cams = [k.split(".")[-1] for k in video_keys(info["features"])]
         raise DatasetError(f"{root} has no camera {camera!r}; its cameras: {', '.join(cams) or 'none'}")
     fps = int(info["fps"])
     eps = _episode_videos(root, key)

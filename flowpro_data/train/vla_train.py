@@ -47,7 +47,7 @@ import torch
 from flowpro_data.console import progress
 from flowpro_data.dataset import read_frame_table, read_info
 from flowpro_data.errors import DatasetError, FlowproError, TrainingDivergedError, UsageError
-from flowpro_data.keys import OBS_IMAGES_PREFIX
+from flowpro_data.keys import OBS_IMAGES_PREFIX, video_keys
 from flowpro_data.train.data import read_policy_frames, round_buffers
 from flowpro_data.train.distributed import Dist
 from flowpro_data.train.mixing import BUFFERS, BatchMixSampler
@@ -99,7 +99,7 @@ class VlaInput:
             resized = resize_with_pad_torch(frames.float() / 255, h, w)  # lerobot's float path, then 8 bits again
             images[key] = (resized * 255).round().to(torch.uint8)
         if not images:
-            cams = [k for k, v in info["features"].items() if v.get("dtype") == "video"]
+            cams = video_keys(info["features"])
             raise DatasetError(f"{root} has none of the policy's cameras {', '.join(cfg.image_features)} (it has "
                                f"{', '.join(cams) or 'none'}); rename the dataset's or the checkpoint's features")
         return VlaRawObservation(images, self.adapter.task_ids(_tasks(root, episodes, frame_index)))

@@ -24,7 +24,7 @@ from flowpro_data.dataset import (
     read_parquet,
 )
 from flowpro_data.errors import DatasetError, UsageError
-from flowpro_data.keys import INTERVENTIONS_PATH, OBS_IMAGES_PREFIX
+from flowpro_data.keys import INTERVENTIONS_PATH, OBS_IMAGES_PREFIX, video_keys
 
 
 @dataclass(frozen=True)
@@ -164,8 +164,7 @@ class EpisodeVideo:
 def camera_names(root: Path) -> list[str]:
     """The dataset's cameras (observation.images.NAME video features), in info.json order."""
     feats = read_info(root)["features"]
-    return [k[len(OBS_IMAGES_PREFIX):] for k, f in feats.items()
-            if f.get("dtype") == "video" and k.startswith(OBS_IMAGES_PREFIX)]
+    return [k[len(OBS_IMAGES_PREFIX):] for k in video_keys(feats) if k.startswith(OBS_IMAGES_PREFIX)]
 
 
 def episode_videos(root: Path, episode: int) -> list[EpisodeVideo]:
