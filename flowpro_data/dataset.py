@@ -9,6 +9,7 @@ outside the frames. Pair building, training and the viewer all read through here
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from collections import Counter
@@ -28,6 +29,7 @@ from flowpro_data.keys import (
     DATA_DIR,
     EPISODE_INDEX,
     EPISODES_DIR,
+    FLOWPRO_META_PATH,
     FRAME_INDEX,
     INFO_PATH,
     INTERVENTION_INDEX,
@@ -70,6 +72,27 @@ def read_info(root: Path) -> dict[str, Any]:
     if missing:
         raise DatasetError(f"{path} lacks {', '.join(missing)}: it is not a LeRobot info.json")
     return info
+
+
+def content_digests(root: Path) -> dict[str, str]:
+    """sha256 of every file of a dataset by what it holds, by relative path: parquet and mp4 files by their
+    bytes, JSON files by their content (key order is not part of the format), meta/flowpro.json without the
+    ingest time of each source. Two ingests of the same logs with the same encoder build give equal digests
+    (on one machine, one process or a cluster)."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if not p.is_file():
+            continue
+        rel = p.relative_to(root).as_posix()
+        data = p.read_bytes()
+        if p.suffix == ".json":
+            content = json.loads(data)
+            if rel == FLOWPRO_META_PATH:
+                for source in content["sources"]:
+                    source.pop("ingested_at")
+            data = json.dumps(content, sort_keys=True).encode()
+        out[rel] = hashlib.sha256(data).hexdigest()
+    return out
 
 
 def read_parquet(path: Path, columns: Sequence[str] | None = None) -> pa.Table:

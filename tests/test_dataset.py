@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from fnmatch import fnmatch
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import pytest
 
 from flowpro_data import keys
 from flowpro_data.dataset import (
+    content_digests,
     data_files,
     existing_pairs_path,
     list_rounds,
@@ -86,3 +88,21 @@ def test_pairs_tables_are_found_by_round(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match=r"has no pairs table for round 3 \(.*round-003\.parquet does not "
                                            r"exist\); rounds that exist: 2, 10$"):
         read_pairs(tmp_path, 3)
+
+
+def test_content_digests_ignore_json_key_order_and_ingest_times_only(tmp_path: Path) -> None:
+    def write(root: Path, stats: dict, sources: list[dict], video: bytes) -> dict[str, str]:
+        (root / "meta").mkdir(parents=True)
+        (root / "meta" / "stats.json").write_text(json.dumps(stats))
+        (root / keys.FLOWPRO_META_PATH).write_text(json.dumps({"sources": sources}))
+        (root / "videos").mkdir()
+        (root / "videos" / "a.mp4").write_bytes(video)
+        return content_digests(root)
+
+    src = {"log": "a.mcap", "frames": 3, "ingested_at": "2026-12-15T10:00:00Z"}
+    a = write(tmp_path / "a", {"x": 1, "y": 2}, [src], b"\x00\x01")
+    b = write(tmp_path / "b", {"y": 2, "x": 1}, [src | {"ingested_at": "2026-12-16T11:00:00Z"}], b"\x00\x01")
+    assert a == b and set(a) == {"meta/stats.json", keys.FLOWPRO_META_PATH, "videos/a.mp4"}
+    assert write(tmp_path / "c", {"x": 1, "y": 3}, [src], b"\x00\x01") != a  # content
+    assert write(tmp_path / "d", {"x": 1, "y": 2}, [src | {"frames": 4}], b"\x00\x01") != a  # a source's field
+    assert write(tmp_path / "e", {"x": 1, "y": 2}, [src], b"\x00\x02") != a  # bytes of a video

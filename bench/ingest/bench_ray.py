@@ -17,12 +17,11 @@ what Ray costs where it gains nothing.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 from pathlib import Path
 
-from flowpro_data.keys import FLOWPRO_META_PATH
+from flowpro_data.dataset import content_digests
 
 from ..measure import results_header
 from .bench_ingest import ingest, make_log
@@ -33,25 +32,6 @@ RUNS: dict[str, tuple[str, ...]] = {
     "ray, local instance": ("--executor", "ray"),
 }
 """The executor settings compared; the first is the baseline."""
-
-
-def digests(root: Path) -> dict[str, str]:
-    """sha256 per file; JSON files by content (key order is not part of the format),
-    meta/flowpro.json without its ingest times."""
-    out = {}
-    for p in sorted(root.rglob("*")):
-        if not p.is_file():
-            continue
-        rel = p.relative_to(root).as_posix()
-        data = p.read_bytes()
-        if p.suffix == ".json":
-            content = json.loads(data)
-            if rel == FLOWPRO_META_PATH:
-                for source in content["sources"]:
-                    source.pop("ingested_at")
-            data = json.dumps(content, sort_keys=True).encode()
-        out[rel] = hashlib.sha256(data).hexdigest()
-    return out
 
 
 def main() -> int:
@@ -77,12 +57,12 @@ def main() -> int:
             print(name, runs[name][-1], flush=True)
     best = {name: max(r, key=lambda m: m["fps"]) for name, r in runs.items()}
     base = best[names[0]]
-    reference = digests(work / "ds0")
+    reference = content_digests(work / "ds0")
     summary = {
         **results_header("bench.ingest.bench_ray"),
         "logs": args.logs, "seconds_per_log": args.seconds, "runs": runs, "best": best,
         "ratio_to_baseline": {name: round(r["fps"] / base["fps"], 2) for name, r in best.items()},
-        "identical_to_baseline": {name: digests(work / f"ds{k}") == reference for k, name in enumerate(names)},
+        "identical_to_baseline": {name: content_digests(work / f"ds{k}") == reference for k, name in enumerate(names)},
     }
     args.out.write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary, indent=1))

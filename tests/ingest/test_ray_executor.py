@@ -29,12 +29,12 @@ from factories import LogSpec, write_log
 from ray.cluster_utils import Cluster
 
 from flowpro_data.console import LOGGER_NAME
+from flowpro_data.dataset import content_digests
 from flowpro_data.errors import UsageError
 from flowpro_data.ingest.cli import main as ingest_main
 from flowpro_data.ingest.distributed import RayRunner, collect_part
 from flowpro_data.ingest.run import IngestConfig, staging_dir
 from flowpro_data.ingest.source import LogSource
-from flowpro_data.keys import FLOWPRO_META_PATH
 
 OBJECT_STORE_BYTES = 80 * 1024**2
 """Per node; Ray's floor is 75 MiB. The parts of these logs are a few hundred kB."""
@@ -70,28 +70,6 @@ def reference(logs: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Pat
     return out, json.loads(report.read_text())
 
 
-def file_digests(root: Path) -> dict[str, str]:
-    """sha256 of every file of a dataset: parquet and mp4 files by their bytes, JSON files by their content
-    (lerobot writes stats.json's keys in set order, which differs between processes), meta/flowpro.json
-    aside (it holds ingest times; see sources_without_times)."""
-    out = {}
-    for p in sorted(root.rglob("*")):
-        rel = p.relative_to(root).as_posix()
-        if p.is_file() and rel != FLOWPRO_META_PATH:
-            data = p.read_bytes()
-            if p.suffix == ".json":
-                data = json.dumps(json.loads(data), sort_keys=True).encode()
-            out[rel] = hashlib.sha256(data).hexdigest()
-    return out
-
-
-def sources_without_times(root: Path) -> dict:
-    meta = json.loads((root / FLOWPRO_META_PATH).read_text())
-    for s in meta["sources"]:
-        s.pop("ingested_at")
-    return meta
-
-
 def per_log(report: dict) -> list[tuple]:
     return [(r["log"], r["status"], r["sha256"], r["episodes"], r["frames"], r["interventions"], r["errors"])
             for r in report["logs"]]
@@ -107,7 +85,7 @@ def test_on_a_laptop_ray_starts_a_local_instance_and_gives_the_same_dataset(
     assert ingest_main([log, "--out", str(tmp_path / "ray"), "--executor", "ray", "-q"]) == 0
     assert not ray.is_initialized()
     assert ingest_main([log, "--out", str(tmp_path / "single"), "-q"]) == 0
-    assert file_digests(tmp_path / "ray") == file_digests(tmp_path / "single")
+    assert content_digests(tmp_path / "ray") == content_digests(tmp_path / "single")
 
 
 def test_a_killed_ray_ingest_resumes_and_equals_a_single_process_ingest(
@@ -155,12 +133,11 @@ def test_a_killed_ray_ingest_resumes_and_equals_a_single_process_ingest(
 
     # 3. the dataset is the single-process one: the same data, metadata, stats, interventions and videos (byte
     # for byte: the same encoder build on the same machine)
-    digests = file_digests(out)
+    digests = content_digests(out)  # meta/flowpro.json among them: its sources, ingest times aside
     assert {"data/chunk-000/file-000.parquet", "meta/interventions.parquet", "meta/stats.json",
-            "meta/episodes/chunk-000/file-000.parquet", "videos/observation.images.top/chunk-000/file-000.mp4"
-            } <= set(digests)
-    assert digests == file_digests(ref)
-    assert sources_without_times(out) == sources_without_times(ref)
+            "meta/episodes/chunk-000/file-000.parquet", "videos/observation.images.top/chunk-000/file-000.mp4",
+            "meta/flowpro.json"} <= set(digests)
+    assert digests == content_digests(ref)
     episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pandas()
     interventions = pq.read_table(out / "meta/interventions.parquet")
     assert len(episodes) == GOOD_LOGS * 4 and interventions.num_rows == GOOD_LOGS * 2
