@@ -19,8 +19,9 @@ needs only the numbers, so this module computes the same ones:
 
 The same numpy operations in the same order and memory layout give the same float64 bits (checked
 against lerobot itself in tests/ingest/test_lerobot_meta.py). Image stats of uint8 frames take a
-shortcut that gives the same bits: a bincount of the 256 values per channel, whose sums are exact
-integers in float64, replaces the per-channel sort of ``np.histogram``.
+shortcut that gives the same bits: the count of each of the 256 values per channel (OpenCV's histogram of
+each plane), whose weighted sums are exact integers in float64, replaces the per-channel sort of
+``np.histogram``.
 """
 
 from __future__ import annotations
@@ -61,8 +62,8 @@ def feature_stats(values: np.ndarray) -> Stats:
 def image_stats(samples_chw: np.ndarray, scale: float = 255.0) -> Stats:
     """Per-channel stats of sampled (N, C, H, W) frames divided by ``scale`` (lerobot stores RGB in
     [0, 1]), shaped (C, 1, 1); count is N, the number of sampled frames (lerobot's episode stats then
-    replace it by the episode's length, as the dataset writer does). uint8 frames take the exact bincount
-    shortcut; other dtypes the general path."""
+    replace it by the episode's length, as the dataset writer does). uint8 frames take the exact
+    value-count shortcut; other dtypes the general path."""
     n, channels, height, width = samples_chw.shape
     pixels = n * height * width
     if samples_chw.dtype == np.uint8 and pixels >= 2 and pixels * 255**2 < _EXACT_SUM_LIMIT:
